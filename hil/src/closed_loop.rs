@@ -65,7 +65,7 @@ pub fn fly_msp(model: &EnvModel, scenario: Scenario, faults: LinkFaults, seed: u
     let (mut frame, mut arrived) = ([0u8; 64], Vec::new());
     for k in 0u32.. {
         let now_ms = k * dt_ms;
-        let action = ctl.policy(&env);
+        let action = ctl.command_action(&env);
         let cmd = model.quad.scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
         let n = msp::encode_set_raw_rc(Version::V1, &mapper.of_command(&cmd), &mut frame).unwrap_or(0);
         arrived.clear();
@@ -109,7 +109,7 @@ mod tests {
         let t = testset::test_forests()[0];
         let mut direct = Env::new(m.clone(), testset::scenario(&m, &t));
         let ctl = HoverAndGo::default();
-        direct.fly(&mut |e| ctl.policy(e)).unwrap();
+        direct.fly(&mut ctl.clone()).unwrap();
         let run = fly_msp(&m, testset::scenario(&m, &t), LinkFaults::default(), 1).unwrap();
         assert_eq!(direct.state().stats.done, Some(DoneReason::Success));
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);

@@ -36,7 +36,7 @@ fn test_forest_flights_are_reproducible() {
     let ctl = HoverAndGo::default();
     let fly = |k: usize| {
         let mut env = Env::new(model.clone(), testset::scenario(&model, &forests[k]));
-        (env.fly(&mut |e| ctl.policy(e)).unwrap(), env.state().stats)
+        (env.fly(&mut ctl.clone()).unwrap(), env.state().stats)
     };
     for k in [0, 13] {
         let (a, sa) = fly(k);

@@ -71,7 +71,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     for _ in 0..args.steps {
         before = *env.quad();
         substeps.clear();
-        if env.step_recording(ctl.policy(&env), &mut substeps)?.done.is_some() {
+        if env.step_recording(ctl.command_action(&env), &mut substeps)?.done.is_some() {
             break;
         }
     }

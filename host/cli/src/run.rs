@@ -95,7 +95,7 @@ impl Controller {
             Self::Direct => {
                 let mut env = Env::new(model.clone(), scenario);
                 let ctl = HoverAndGo::default();
-                let samples = env.fly(&mut |e| ctl.policy(e))?;
+                let samples = env.fly(&mut ctl.clone())?;
                 (samples, env.state().stats)
             }
             Self::MspLoop => {

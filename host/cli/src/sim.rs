@@ -44,7 +44,7 @@ pub fn run(args: &SimArgs) -> Result<()> {
 
     let mut env = Env::new(model, scenario);
     let ctl = HoverAndGo::default();
-    let samples = env.fly(&mut |e| ctl.policy(e))?;
+    let samples = env.fly(&mut ctl.clone())?;
     let stats = env.state().stats;
 
     let csv = out.join("trajectory.csv");

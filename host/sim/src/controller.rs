@@ -6,6 +6,7 @@ use crate::distance_map;
 use crate::dynamics::QuadState;
 use crate::env::{Env, EnvModel};
 use crate::math::Vec3;
+use crate::policy::Policy;
 use evpilot_core::CtbrCommand;
 
 /// Gains and timing of [`HoverAndGo`].
@@ -63,7 +64,7 @@ impl HoverAndGo {
     }
 
     /// The action for `env`'s current state, holding the start height.
-    pub fn policy(&self, env: &Env) -> [f32; 4] {
+    pub fn command_action(&self, env: &Env) -> [f32; 4] {
         let st = env.state();
         let sc = &st.scenario;
         self.action(
@@ -134,6 +135,14 @@ impl HoverAndGo {
     }
 }
 
+impl Policy for HoverAndGo {
+    /// Stateless: the timing comes from the episode clock.
+    fn reset(&mut self) {}
+    fn act(&mut self, env: &Env) -> [f32; 4] {
+        self.command_action(env)
+    }
+}
+
 fn wrap(a: f64) -> f64 {
     let t = core::f64::consts::TAU;
     a - t * ((a + core::f64::consts::PI) / t).floor()
@@ -154,8 +163,7 @@ mod tests {
         let start = model.start_position();
         let scenario = Scenario { forest, start_pos_world_m: start, command_world_mps: [5.0, 0.0, 0.0] };
         let mut env = Env::new(model.clone(), scenario);
-        let ctl = HoverAndGo::default();
-        let samples = env.fly(&mut |e| ctl.policy(e)).unwrap();
+        let samples = env.fly(&mut HoverAndGo::default()).unwrap();
         let stats = env.state().stats;
         assert_eq!(stats.done, Some(crate::env::DoneReason::Success), "{stats:?}");
         assert_eq!(samples.len(), stats.steps as usize + 1);

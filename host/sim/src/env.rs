@@ -15,6 +15,7 @@ use crate::error::{ConfigError, SimError};
 use crate::forest::Forest;
 use crate::math::Vec3;
 use crate::observation;
+use crate::policy::Policy;
 use crate::reward::{self, RewardInput, RewardTerms};
 use crate::trajectory::Sample;
 
@@ -366,11 +367,13 @@ impl Env {
         f64::from(self.state.stats.steps) * self.model.quad.control_dt_s
     }
 
-    /// Flies the episode to its end with `policy`, returning one sample per step (the start included).
-    pub fn fly(&mut self, policy: &mut dyn FnMut(&Env) -> [f32; 4]) -> Result<Vec<Sample>, SimError> {
+    /// Resets `policy` and flies the episode to its end with it, returning one sample per step (the
+    /// start included).
+    pub fn fly(&mut self, policy: &mut dyn Policy) -> Result<Vec<Sample>, SimError> {
         let mut samples = vec![Sample::of(0.0, &self.quad, self.state.prev_action, 0.0)];
+        policy.reset();
         loop {
-            let action = policy(self);
+            let action = policy.act(self);
             let out = self.step(action)?;
             samples.push(Sample::of(self.time_s(), &self.quad, action, out.reward));
             if out.done.is_some() {

@@ -38,6 +38,9 @@ pub struct StepView<'a> {
     pub dones: &'a [bool],
     /// Per-env details.
     pub infos: &'a [StepInfo],
+    /// Last observations of the episodes that ended on this step, `n_envs × obs_dim` (rows of envs
+    /// whose `dones` is false hold stale values): what a learner bootstraps from on truncation.
+    pub final_obs: &'a [f32],
 }
 
 #[derive(Clone, Debug)]
@@ -59,6 +62,7 @@ pub struct VecEnv {
     n_envs: usize,
     blocks: Vec<Block>,
     obs: Vec<f32>,
+    final_obs: Vec<f32>,
     rewards: Vec<f32>,
     dones: Vec<bool>,
     infos: Vec<StepInfo>,
@@ -98,6 +102,7 @@ impl VecEnv {
             model,
             n_envs,
             blocks,
+            final_obs: obs.clone(),
             obs,
             rewards: vec![0.0; n_blocks * LANES],
             dones: vec![false; n_blocks * LANES],
@@ -143,11 +148,12 @@ impl VecEnv {
         self.blocks
             .par_iter_mut()
             .zip(self.obs.par_chunks_mut(LANES * obs_dim))
+            .zip(self.final_obs.par_chunks_mut(LANES * obs_dim))
             .zip(self.rewards.par_chunks_mut(LANES))
             .zip(self.dones.par_chunks_mut(LANES))
             .zip(self.infos.par_chunks_mut(LANES))
             .enumerate()
-            .for_each(|(b, ((((block, obs), rewards), dones), infos))| {
+            .for_each(|(b, (((((block, obs), final_obs), rewards), dones), infos))| {
                 let first = b * LANES;
                 let n = block.slots.len();
                 let lane_cmd = lanes_of(|lane| cmds[first + lane.min(n - 1)]);
@@ -166,6 +172,7 @@ impl VecEnv {
                     infos[lane] =
                         StepInfo { terms: out.terms, done: out.done, episode: out.done.map(|_| slot.state.stats) };
                     if out.done.is_some() {
+                        final_obs[lane * obs_dim..][..obs_dim].copy_from_slice(o);
                         let scenario = Scenario::sample_training(model, &mut slot.rng);
                         start_lane(model, block, lane, scenario, o);
                     }
@@ -177,6 +184,7 @@ impl VecEnv {
             rewards: &self.rewards[..n],
             dones: &self.dones[..n],
             infos: &self.infos[..n],
+            final_obs: &self.final_obs[..n * obs_dim],
         })
     }
 
@@ -292,6 +300,7 @@ mod tests {
                 if r.done.is_some() {
                     ended[i] = true;
                     assert_eq!(out.infos[i].episode, Some(env.state().stats));
+                    assert_eq!(out.final_obs[i * m.obs_dim()..(i + 1) * m.obs_dim()], *env.observation());
                 } else {
                     assert_eq!(out.obs[i * m.obs_dim()..(i + 1) * m.obs_dim()], *env.observation());
                 }

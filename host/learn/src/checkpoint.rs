@@ -1,0 +1,173 @@
+//! Checkpoints as safetensors files: named f32/f64 tensors plus string metadata, written atomically
+//! (temporary file, then rename) so a crash never leaves a half-written checkpoint. Python opens them
+//! with `safetensors.numpy.load_file`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::error::LearnError;
+
+/// Data of one tensor.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Data {
+    /// 32-bit floats (weights).
+    F32(Vec<f32>),
+    /// 64-bit floats (statistics that must round-trip exactly).
+    F64(Vec<f64>),
+}
+
+/// A tensor: shape and row-major data.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Entry {
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Data, `shape.iter().product()` values.
+    pub data: Data,
+}
+
+/// Named tensors and metadata of one checkpoint file.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Checkpoint {
+    /// Tensors by name.
+    pub tensors: BTreeMap<String, Entry>,
+    /// String metadata (format, version, network specs, counters).
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl Checkpoint {
+    /// Adds an f32 tensor.
+    pub fn put_f32(&mut self, name: impl Into<String>, shape: Vec<usize>, data: Vec<f32>) {
+        self.tensors.insert(name.into(), Entry { shape, data: Data::F32(data) });
+    }
+
+    /// Adds an f64 tensor.
+    pub fn put_f64(&mut self, name: impl Into<String>, data: Vec<f64>) {
+        self.tensors.insert(name.into(), Entry { shape: vec![data.len()], data: Data::F64(data) });
+    }
+
+    /// Data of an f32 tensor.
+    pub fn f32s(&self, name: &str) -> Result<Vec<f32>, LearnError> {
+        match self.tensors.get(name).map(|e| &e.data) {
+            Some(Data::F32(v)) => Ok(v.clone()),
+            _ => Err(LearnError::MissingTensor(format!("{name} (f32)"))),
+        }
+    }
+
+    /// Data of an f64 tensor.
+    pub fn f64s(&self, name: &str) -> Result<Vec<f64>, LearnError> {
+        match self.tensors.get(name).map(|e| &e.data) {
+            Some(Data::F64(v)) => Ok(v.clone()),
+            _ => Err(LearnError::MissingTensor(format!("{name} (f64)"))),
+        }
+    }
+
+    /// A metadata value, or a [`LearnError::Checkpoint`] naming the missing key.
+    pub fn meta(&self, path: &Path, key: &str) -> Result<&str, LearnError> {
+        self.metadata.get(key).map(String::as_str).ok_or_else(|| LearnError::Checkpoint {
+            path: path.to_path_buf(),
+            why: format!("metadata key `{key}` is missing"),
+        })
+    }
+
+    /// Writes the checkpoint to `path` atomically.
+    pub fn save(&self, path: &Path) -> Result<(), LearnError> {
+        let io = |source| LearnError::Io { path: path.to_path_buf(), source };
+        let bytes: BTreeMap<&String, (Dtype, Vec<u8>)> = self
+            .tensors
+            .iter()
+            .map(|(k, e)| {
+                let b = match &e.data {
+                    Data::F32(v) => (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                    Data::F64(v) => (Dtype::F64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                };
+                (k, b)
+            })
+            .collect();
+        let views = self
+            .tensors
+            .iter()
+            .map(|(k, e)| {
+                let (dtype, data) = &bytes[k];
+                TensorView::new(*dtype, e.shape.clone(), data).map(|v| (k.clone(), v))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| self.bad(path, format!("{e:?}")))?;
+        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        let buf = safetensors::tensor::serialize(views, &Some(meta)).map_err(|e| self.bad(path, format!("{e:?}")))?;
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        let tmp = tmp_path(path);
+        std::fs::write(&tmp, buf).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    /// Reads a checkpoint; any malformed content is a [`LearnError::Checkpoint`].
+    pub fn load(path: &Path) -> Result<Self, LearnError> {
+        let bytes = std::fs::read(path).map_err(|source| LearnError::Io { path: path.to_path_buf(), source })?;
+        let bad = |why: String| LearnError::Checkpoint { path: path.to_path_buf(), why };
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("not a safetensors file ({e:?})")))?;
+        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(format!("{e:?}")))?;
+        let metadata = header.metadata().clone().unwrap_or_default().into_iter().collect();
+        let mut tensors = BTreeMap::new();
+        for (name, view) in st.tensors() {
+            let raw = view.data();
+            let data = match view.dtype() {
+                Dtype::F32 => {
+                    Data::F32(raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+                }
+                Dtype::F64 => {
+                    Data::F64(raw.chunks_exact(8).map(|c| f64::from_le_bytes(core::array::from_fn(|i| c[i]))).collect())
+                }
+                other => return Err(bad(format!("tensor `{name}` has dtype {other:?}; only F32 and F64 are used"))),
+            };
+            tensors.insert(name, Entry { shape: view.shape().to_vec(), data });
+        }
+        Ok(Self { tensors, metadata })
+    }
+
+    fn bad(&self, path: &Path, why: String) -> LearnError {
+        LearnError::Checkpoint { path: path.to_path_buf(), why }
+    }
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".tmp");
+    path.with_file_name(name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_tensors_and_metadata_exactly() {
+        let dir = std::env::temp_dir().join(format!("evpilot-ckpt-{}", std::process::id()));
+        let path = dir.join("a.safetensors");
+        let mut c = Checkpoint::default();
+        c.put_f32("w", vec![2, 3], vec![1.0, -2.5, 3.25, f32::MIN_POSITIVE, 0.0, 7.0]);
+        c.put_f64("mean", vec![0.1, 1.0 / 3.0]);
+        c.metadata.insert("format".into(), "test".into());
+        c.save(&path).unwrap();
+        let back = Checkpoint::load(&path).unwrap();
+        assert_eq!(back, c);
+        assert!(!tmp_path(&path).exists());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn garbage_is_a_clear_error() {
+        let dir = std::env::temp_dir().join(format!("evpilot-ckpt-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("bad.safetensors");
+        std::fs::write(&path, b"definitely not safetensors").unwrap();
+        let err = Checkpoint::load(&path).unwrap_err().to_string();
+        assert!(err.contains("bad.safetensors") && err.contains("not a safetensors file"), "{err}");
+        let missing = Checkpoint::load(&dir.join("none.safetensors")).unwrap_err().to_string();
+        assert!(missing.contains("none.safetensors"), "{missing}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
