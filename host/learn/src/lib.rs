@@ -16,3 +16,12 @@ pub mod task;
 pub mod teacher;
 
 pub use error::LearnError;
+
+/// Runs `f` with LibTorch's global generator seeded to `seed`, holding a process-wide lock so that
+/// concurrent initialisations (tests run in parallel threads) cannot interleave their draws.
+pub fn with_torch_seed<T>(seed: u64, f: impl FnOnce() -> T) -> T {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = LOCK.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    tch::manual_seed(seed as i64);
+    f()
+}

@@ -206,13 +206,16 @@ mod tests {
 
     #[test]
     fn plain_rust_forward_equals_tch() {
-        tch::manual_seed(3);
         let vs = nn::VarStore::new(Device::Cpu);
         for activation in [OutputActivation::Tanh, OutputActivation::Identity] {
             let spec = MlpSpec { input: 13, hidden: vec![17, 9], output: 4, activation };
             let prefix = format!("{activation:?}");
-            let mlp = Mlp::new(&(vs.root() / prefix.as_str()), &spec, 1.0);
-            let x = Tensor::randn([5, 13], (Kind::Float, Device::Cpu));
+            let (mlp, x) = crate::with_torch_seed(3, || {
+                (
+                    Mlp::new(&(vs.root() / prefix.as_str()), &spec, 1.0),
+                    Tensor::randn([5, 13], (Kind::Float, Device::Cpu)),
+                )
+            });
             let want = tensor_to_vec(&mlp.forward(&x));
             let w = MlpWeights::from_var_store(&spec, &vs, &prefix).unwrap();
             let xs = tensor_to_vec(&x);

@@ -295,8 +295,8 @@ impl Ppo {
     /// A fresh learner for observations of `obs_dim` values and `act_dim` actions.
     pub fn new(cfg: PpoConfig, obs_dim: usize, act_dim: usize) -> Result<Self, LearnError> {
         cfg.validate()?;
-        tch::manual_seed(cfg.seed as i64);
-        let net = ActorCritic::new(obs_dim, act_dim, &cfg.hidden, cfg.init_log_std);
+        let net =
+            crate::with_torch_seed(cfg.seed, || ActorCritic::new(obs_dim, act_dim, &cfg.hidden, cfg.init_log_std));
         let adam = Adam::new(net.vs.variables().into_iter().collect(), 1e-5);
         Ok(Self {
             cfg,
