@@ -4,12 +4,14 @@
 mod alloc_meter;
 mod bench;
 mod bench_events;
+mod bench_ppo;
 mod bench_render;
 mod events_cmd;
 mod pipeline;
 mod render_cmd;
 mod run;
 mod sim;
+mod teacher_cmd;
 
 use std::path::PathBuf;
 
@@ -44,6 +46,11 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Train the PPO state teacher of a run config into `runs/<name>/teacher/`.
+    Teacher(teacher_cmd::TeacherArgs),
+    /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
+    /// eval.json, eval.md and top-down plots.
+    Eval(teacher_cmd::EvalArgs),
     /// Fly the scripted hover-and-go controller; write a trajectory CSV and a top-down SVG plot.
     Sim(sim::SimArgs),
     /// Render what the event camera sees after a short scripted flight: frame.png and events.png.
@@ -65,6 +72,8 @@ enum BenchCommand {
     Events(bench_events::BenchEventsArgs),
     /// Frames per second of the 640×480 renderer for 1 and all threads.
     Render(bench_render::BenchRenderArgs),
+    /// PPO env-steps/s with the learner, split sim / rollout inference / update, Rust vs LibTorch inference.
+    Ppo(bench_ppo::BenchPpoArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -87,10 +96,13 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run { config, runs_dir, force } => run::main_job(&config, &runs_dir, force),
         Command::Sim(args) => sim::run(&args),
+        Command::Teacher(args) => teacher_cmd::run(&args),
+        Command::Eval(args) => teacher_cmd::eval_cmd(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),
         Command::Bench { what: BenchCommand::Sim(args) } => bench::sim(&args),
         Command::Bench { what: BenchCommand::Events(args) } => bench_events::events(&args),
         Command::Bench { what: BenchCommand::Render(args) } => bench_render::render_fps(&args),
+        Command::Bench { what: BenchCommand::Ppo(args) } => bench_ppo::ppo(&args),
     }
 }

@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use evpilot_learn::teacher_train::TeacherConfig;
 use evpilot_sim::{EnvModel, Scenario, SimConfig, testset};
 use serde::{Deserialize, Serialize};
 
@@ -19,6 +20,9 @@ pub struct PipelineConfig {
     /// Simulator section.
     #[serde(default)]
     pub sim: SimConfig,
+    /// State-teacher (PPO) section.
+    #[serde(default)]
+    pub teacher: TeacherConfig,
 }
 
 impl PipelineConfig {
@@ -30,6 +34,7 @@ impl PipelineConfig {
             anyhow::bail!("config {}: field `name` = {:?} must be non-empty [A-Za-z0-9_-]", path.display(), cfg.name);
         }
         cfg.sim.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.teacher.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 

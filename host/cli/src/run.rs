@@ -1,11 +1,12 @@
 //! `evpilot run CONFIG`: the main job. Runs every stage available so far into `runs/<name>/`, skipping
 //! stages whose output exists for the same config hash, and writes `report.md`.
 //!
-//! Stages so far, on the paper's 20 test forests (success rate and mean velocity per δ, trajectories,
-//! top-down plots): `sim-eval`, the scripted hover-and-go reference controller flying the simulator
-//! directly, and `sil-msp`, the same controller flying through MSP bytes and the simulated
-//! Betaflight-style flight controller of `evpilot-hil`. The learning stages (teacher, dataset, offline,
-//! online, eval, export, sil with the blob) are added by their issues.
+//! Stages so far, each evaluated on the paper's 20 test forests with the shared harness
+//! (`evpilot_learn::eval`): `teacher`, the PPO state teacher (trained, then evaluated); `sim-eval`, the
+//! scripted hover-and-go reference controller flying the simulator directly; and `sil-msp`, the same
+//! controller flying through MSP bytes and the simulated Betaflight-style flight controller of
+//! `evpilot-hil`. The event stages (dataset, offline, online, export, sil with the blob) are added by
+//! their issues.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -14,34 +15,20 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use evpilot_hil::closed_loop::fly_msp;
 use evpilot_hil::link::LinkFaults;
+use evpilot_learn::LearnError;
+use evpilot_learn::eval::{self, EvalCase, EvalReport};
 use evpilot_sim::controller::HoverAndGo;
-use evpilot_sim::plot::{Flight, top_down_svg};
-use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2, TestForest};
-use evpilot_sim::trajectory::Sample;
-use evpilot_sim::{Env, EnvModel, EpisodeStats, Scenario, trajectory};
+use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
+use evpilot_sim::{EnvModel, Policy, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
-use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use crate::pipeline::{PipelineConfig, Stage, write_atomic};
+use crate::teacher_cmd::teacher_stage;
 
-/// Result of one test-forest flight.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-struct ForestResult {
-    index: usize,
-    density_per_m2: f64,
-    seed: u64,
-    success: bool,
-    end: String,
-    progress_m: f64,
-    mean_speed_mps: f64,
-    steps: u32,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-struct EvalSummary {
-    controller: String,
-    forests: Vec<ForestResult>,
+/// One evaluated method of the report.
+struct Method {
+    stage: &'static str,
+    report: EvalReport,
     wall_s: f64,
 }
 
@@ -54,11 +41,18 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     write_atomic(&run_dir.join("config.resolved.toml"), cfg.resolved_toml()?.as_bytes())?;
     tracing::info!(run = %run_dir.display(), hash, "main job");
 
-    let summaries = [Controller::Direct, Controller::MspLoop]
-        .into_iter()
-        .map(|c| eval_stage(&cfg, &hash, &run_dir, force, c))
-        .collect::<Result<Vec<_>>>()?;
-    let report = report(&cfg, &hash, &summaries);
+    let t0 = Instant::now();
+    teacher_stage(&cfg, &run_dir, true, force)?;
+    let teacher_eval = run_dir.join("teacher").join("eval").join("eval.json");
+    let mut methods =
+        vec![Method { stage: "teacher", report: read_report(&teacher_eval)?, wall_s: t0.elapsed().as_secs_f64() }];
+    for c in [Reference::Direct, Reference::MspLoop] {
+        methods.push(reference_stage(&cfg, &hash, &run_dir, force, c)?);
+    }
+    let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
+        .ok()
+        .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
+    let report = report(&cfg, &hash, &methods, teacher_wall);
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
     println!("{report}");
@@ -66,16 +60,20 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     Ok(())
 }
 
-/// How the reference controller reaches the simulator.
+fn read_report(path: &Path) -> Result<EvalReport> {
+    EvalReport::read(path).context("reading an earlier stage's evaluation")
+}
+
+/// How the scripted reference controller reaches the simulator.
 #[derive(Clone, Copy, Debug)]
-enum Controller {
+enum Reference {
     /// Normalised actions straight into the simulator.
     Direct,
     /// CTBR → Betaflight RC → MSP bytes → simulated flight controller → simulator.
     MspLoop,
 }
 
-impl Controller {
+impl Reference {
     fn stage(self) -> &'static str {
         match self {
             Self::Direct => "sim-eval",
@@ -85,97 +83,53 @@ impl Controller {
 
     fn label(self) -> &'static str {
         match self {
-            Self::Direct => "scripted hover-and-go",
-            Self::MspLoop => "scripted hover-and-go via MSP + simulated FC",
+            Self::Direct => "scripted hover-and-go (reference controller, not learned)",
+            Self::MspLoop => "scripted hover-and-go via MSP + simulated FC (reference controller, not learned)",
         }
     }
-
-    fn fly(self, model: &EnvModel, t: &TestForest, scenario: Scenario) -> Result<(Vec<Sample>, EpisodeStats)> {
-        Ok(match self {
-            Self::Direct => {
-                let mut env = Env::new(model.clone(), scenario);
-                let ctl = HoverAndGo::default();
-                let samples = env.fly(&mut ctl.clone())?;
-                (samples, env.state().stats)
-            }
-            Self::MspLoop => {
-                let run = fly_msp(model, scenario, LinkFaults::default(), t.seed)?;
-                (run.samples, run.stats)
-            }
-        })
-    }
 }
 
-/// Runs (or reuses, for the same config hash) the evaluation stage of `controller`.
-fn eval_stage(
-    cfg: &PipelineConfig,
-    hash: &str,
-    run_dir: &Path,
-    force: bool,
-    controller: Controller,
-) -> Result<EvalSummary> {
-    let name = controller.stage();
+/// Runs (or reuses, for the same config hash) the evaluation stage of the reference controller.
+fn reference_stage(cfg: &PipelineConfig, hash: &str, run_dir: &Path, force: bool, r: Reference) -> Result<Method> {
+    let name = r.stage();
     let stage = Stage::new(run_dir, name, hash);
-    let summary_path = stage.dir.join("summary.toml");
+    let json = stage.dir.join("eval.json");
+    let wall_path = stage.dir.join("wall_s.txt");
     if stage.is_done() && !force {
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
-        return toml::from_str(&std::fs::read_to_string(&summary_path)?)
-            .with_context(|| format!("reading {name} summary"));
+        let wall_s = std::fs::read_to_string(&wall_path).ok().and_then(|w| w.trim().parse().ok()).unwrap_or(0.0);
+        return Ok(Method { stage: name, report: read_report(&json)?, wall_s });
     }
-    let t0 = Instant::now();
-    let s = evaluate(cfg, &stage.dir, controller)?;
-    tracing::info!("stage {name}: {} forests in {:.1} s", s.forests.len(), t0.elapsed().as_secs_f64());
-    write_atomic(&summary_path, toml::to_string(&s)?.as_bytes())?;
-    stage.mark_done()?;
-    Ok(s)
-}
-
-fn evaluate(cfg: &PipelineConfig, dir: &Path, controller: Controller) -> Result<EvalSummary> {
-    std::fs::create_dir_all(dir)?;
     let model = EnvModel::new(cfg.sim.clone())?;
-    let forests = testset::test_forests();
-    let bar = ProgressBar::new(forests.len() as u64).with_style(
-        ProgressStyle::with_template(&format!(
-            "{} {{bar:30}} {{pos}}/{{len}} forests [{{elapsed}}]",
-            controller.stage()
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let cases = eval::paper_cases();
+    let bar = ProgressBar::new(cases.len() as u64).with_style(
+        ProgressStyle::with_template(&format!("{name} {{bar:30}} {{pos}}/{{len}} forests [{{elapsed}}]"))
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let t0 = Instant::now();
-    let results = forests
-        .par_iter()
-        .map(|t| {
-            let r = fly_test_forest(&model, controller, t, dir);
-            bar.inc(1);
-            r
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let report = match r {
+        Reference::Direct => {
+            let make = || Box::new(HoverAndGo::default()) as Box<dyn Policy>;
+            eval::evaluate_policy(&model, r.label(), &cases, &make, Some(&stage.dir), &|| bar.inc(1))?
+        }
+        Reference::MspLoop => {
+            let fly = |case: &EvalCase, scenario: Scenario| {
+                let run = fly_msp(&model, scenario, LinkFaults::default(), case.seed)?;
+                Ok::<_, LearnError>((run.samples, run.stats))
+            };
+            eval::evaluate_with(&model, r.label(), &cases, &fly, Some(&stage.dir), &|| bar.inc(1))?
+        }
+    };
     bar.finish_and_clear();
-    Ok(EvalSummary { controller: controller.label().into(), forests: results, wall_s: t0.elapsed().as_secs_f64() })
+    let wall_s = t0.elapsed().as_secs_f64();
+    tracing::info!("stage {name}: {} forests in {wall_s:.1} s", cases.len());
+    report.write(&stage.dir)?;
+    write_atomic(&wall_path, format!("{wall_s:.3}").as_bytes())?;
+    stage.mark_done()?;
+    Ok(Method { stage: name, report, wall_s })
 }
 
-fn fly_test_forest(model: &EnvModel, controller: Controller, t: &TestForest, dir: &Path) -> Result<ForestResult> {
-    let scenario = testset::scenario(model, t);
-    let forest = scenario.forest.clone(); // for the plot; generating it again would cost more
-    let (samples, stats) = controller.fly(model, t, scenario)?;
-    let name = format!("forest{:02}", t.index);
-    trajectory::write_csv(&dir.join(format!("{name}.csv")), &samples)?;
-    let crashed = stats.done.is_some_and(|d| d.is_crash());
-    let title = format!("test forest {} (δ = {}): {}", t.index, t.density_per_m2, stats.end_label());
-    top_down_svg(&dir.join(format!("{name}.svg")), &title, &forest, &[Flight { samples: &samples, crashed }])?;
-    Ok(ForestResult {
-        index: t.index,
-        density_per_m2: t.density_per_m2,
-        seed: t.seed,
-        success: stats.success(model.cfg.task.success_distance_m),
-        end: stats.end_label().to_owned(),
-        progress_m: stats.progress_m,
-        mean_speed_mps: stats.mean_speed_mps(),
-        steps: stats.steps,
-    })
-}
-
-fn report(cfg: &PipelineConfig, hash: &str, summaries: &[EvalSummary]) -> String {
+fn report(cfg: &PipelineConfig, hash: &str, methods: &[Method], teacher_train_s: Option<f64>) -> String {
     let mut r = String::new();
     let _ = writeln!(r, "# evpilot run `{}`\n\nConfig hash `{hash}`, seed {}.\n", cfg.name, cfg.seed);
     let _ = writeln!(r, "## Test forests (paper protocol)\n");
@@ -190,24 +144,24 @@ fn report(cfg: &PipelineConfig, hash: &str, summaries: &[EvalSummary]) -> String
     let _ =
         writeln!(r, "| Method | Success δ=0.04 | Mean vel. δ=0.04 [m/s] | Success δ=0.05 | Mean vel. δ=0.05 [m/s] |");
     let _ = writeln!(r, "|---|---|---|---|---|");
-    for s in summaries {
-        let mut row = format!("| {} (reference controller, not learned) ", s.controller);
+    for m in methods {
+        let mut row = format!("| {} ", m.report.policy);
         for d in TEST_DENSITIES_PER_M2 {
-            let f: Vec<&ForestResult> = s.forests.iter().filter(|f| f.density_per_m2 == d).collect();
-            let succ = f.iter().filter(|f| f.success).count() as f64 / f.len().max(1) as f64;
-            let vel = f.iter().map(|f| f.mean_speed_mps).sum::<f64>() / f.len().max(1) as f64;
-            let _ = write!(row, "| {succ:.2} | {vel:.2} ");
+            match m.report.at(d) {
+                Some(s) => {
+                    let _ = write!(row, "| {:.2} | {:.2} ", s.success_rate, s.mean_velocity_mps);
+                }
+                None => row.push_str("| – | – "),
+            }
         }
         let _ = writeln!(r, "{row}|");
     }
-    for (s, stage) in summaries.iter().zip(["sim-eval", "sil-msp"]) {
-        let _ = writeln!(
-            r,
-            "\n### {}\n\nPlots: `{stage}/forestNN.svg`, trajectories: `{stage}/forestNN.csv`.\n",
-            s.controller
-        );
+    for m in methods {
+        let dir = if m.stage == "teacher" { "teacher/eval" } else { m.stage };
+        let _ =
+            writeln!(r, "\n### {}\n\nPlots: `{dir}/runNN.svg`, trajectories: `{dir}/runNN.csv`.\n", m.report.policy);
         let _ = writeln!(r, "| Forest | δ | End | Progress [m] | Mean speed [m/s] |\n|---|---|---|---|---|");
-        for f in &s.forests {
+        for f in &m.report.runs {
             let _ = writeln!(
                 r,
                 "| {} | {} | {} | {:.1} | {:.2} |",
@@ -215,9 +169,12 @@ fn report(cfg: &PipelineConfig, hash: &str, summaries: &[EvalSummary]) -> String
             );
         }
     }
-    let _ = writeln!(r, "\n## Stage times\n\n| Stage | Wall time [s] |\n|---|---|");
-    for (s, stage) in summaries.iter().zip(["sim-eval", "sil-msp"]) {
-        let _ = writeln!(r, "| {stage} | {:.2} |", s.wall_s);
+    let _ = writeln!(r, "\n## Training-time breakdown\n\n| Stage | Wall time [s] |\n|---|---|");
+    if let Some(t) = teacher_train_s {
+        let _ = writeln!(r, "| teacher (PPO training, from `teacher/log.csv`; curve: `teacher/curve.svg`) | {t:.1} |");
+    }
+    for m in methods.iter().filter(|m| m.stage != "teacher") {
+        let _ = writeln!(r, "| {} (evaluation) | {:.2} |", m.stage, m.wall_s);
     }
     r
 }

@@ -173,20 +173,75 @@ fn render_writes_a_frame_and_an_event_image() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// The quick preset with a teacher small enough for a test (same code paths).
+fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
+    let quick = std::fs::read_to_string(workspace().join("configs/quick.toml")).unwrap();
+    let mut table: toml::Table = quick.parse().unwrap();
+    table.insert("name".into(), "tiny".into());
+    let teacher: toml::Table = toml::from_str(&format!(
+        "eval_every = 2\ncheckpoint_every = 1\n[ppo]\nn_envs = 8\nrollout_steps = 16\nupdates = {updates}\n\
+             hidden = [8, 8]\nminibatches = 2\nepochs = 1\n"
+    ))
+    .unwrap();
+    table.insert("teacher".into(), teacher.into());
+    let path = dir.join(format!("tiny{updates}.toml"));
+    std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
+    path
+}
+
 #[test]
 fn the_main_job_writes_a_report_and_skips_finished_stages() {
     let d = tmp("run");
-    let cfg = workspace().join("configs/quick.toml");
+    let cfg = tiny_config(&d, 3);
     let run = || evpilot(&["run", cfg.to_str().unwrap(), "--runs-dir", "runs"], &d);
     let first = run();
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
-    let report = std::fs::read_to_string(d.join("runs/quick/report.md")).unwrap();
+    let report = std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap();
+    assert!(report.contains("| PPO state teacher |"), "{report}");
     assert!(report.contains("| scripted hover-and-go (reference"), "{report}");
     assert!(report.contains("via MSP + simulated FC"), "{report}");
-    assert_eq!(report.matches("| 19 | 0.05 |").count(), 2, "per-forest rows for both stages");
+    assert_eq!(report.matches("| 19 | 0.05 |").count(), 3, "per-forest rows for the three stages");
+    for f in ["log.csv", "curve.svg", "teacher.safetensors", "last.safetensors", "eval/eval.json", "eval/run19.svg"] {
+        assert!(d.join("runs/tiny/teacher").join(f).exists(), "teacher/{f}");
+    }
+    let log = std::fs::read_to_string(d.join("runs/tiny/teacher/log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "header + one row per update");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 2);
-    assert_eq!(std::fs::read_to_string(d.join("runs/quick/report.md")).unwrap(), report, "same numbers on a re-run");
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 3);
+    assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn teacher_resumes_exactly_and_eval_flies_given_seeds() {
+    let d = tmp("teacher");
+    let teacher = |updates: usize, runs: &str, extra: &[&str]| {
+        let cfg = tiny_config(&d, updates);
+        let mut args = vec!["teacher", "--config", cfg.to_str().unwrap(), "--runs-dir", runs];
+        args.extend_from_slice(extra);
+        let o = evpilot(&args, &d);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    teacher(3, "straight", &[]);
+    teacher(2, "resumed", &[]);
+    let resumed = teacher(3, "resumed", &["--resume"]);
+    assert!(resumed.contains("resuming from") && resumed.contains("update=2"), "{resumed}");
+    let eval = |runs: &str| std::fs::read_to_string(d.join(runs).join("tiny/teacher/eval/eval.json")).unwrap();
+    assert_eq!(eval("straight"), eval("resumed"), "2 updates + resume to 3 flies like 3 straight updates");
+    let log = std::fs::read_to_string(d.join("resumed/tiny/teacher/log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "{log}");
+
+    let ckpt = d.join("straight/tiny/teacher/teacher.safetensors");
+    let o =
+        evpilot(&["eval", "--policy", ckpt.to_str().unwrap(), "--seeds", "3,4", "--density", "0.0", "--out", "ev"], &d);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json = std::fs::read_to_string(d.join("ev/eval.json")).unwrap();
+    assert_eq!(json.matches("\"seed\"").count(), 2, "{json}");
+    assert!(d.join("ev/eval.md").exists() && d.join("ev/run01.svg").exists());
+    let o = evpilot(&["eval", "--policy", "missing.safetensors"], &d);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("missing.safetensors"));
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -7,13 +7,16 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod curve;
 pub mod error;
+pub mod eval;
 pub mod mlp;
 pub mod normalize;
 pub mod ppo;
 pub mod sgdr;
 pub mod task;
 pub mod teacher;
+pub mod teacher_train;
 
 pub use error::LearnError;
 

@@ -74,7 +74,8 @@ pub struct PpoConfig {
     pub target_kl: f64,
     /// Hidden widths of the policy and value MLPs (3 layers = 2 hidden + output).
     pub hidden: Vec<usize>,
-    /// Initial log standard deviation of the action noise.
+    /// Initial log standard deviation of the action noise (−1.6: σ ≈ 0.2; with σ ≈ 0.6 the random
+    /// body rates tumble the quadrotor within a second and PPO first learns to crash early).
     pub init_log_std: f64,
     /// Scale rewards by the running standard deviation of the discounted return.
     pub scale_rewards: bool,
@@ -101,7 +102,7 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             target_kl: 0.0,
             hidden: vec![256, 256],
-            init_log_std: -0.5,
+            init_log_std: -1.6,
             scale_rewards: true,
             inference: RolloutInference::Rust,
             seed: 1,
@@ -198,8 +199,10 @@ pub struct ActorCritic {
 }
 
 impl ActorCritic {
-    /// Fresh networks, initialised from the LibTorch generator.
-    pub fn new(obs_dim: usize, act_dim: usize, hidden: &[usize], init_log_std: f64) -> Self {
+    /// Fresh networks, initialised from the LibTorch generator; the policy mean starts at
+    /// `init_mean` (e.g. the hover action) through the output bias.
+    pub fn new(obs_dim: usize, init_mean: &[f32], hidden: &[usize], init_log_std: f64) -> Self {
+        let act_dim = init_mean.len();
         let vs = nn::VarStore::new(Device::Cpu);
         let actor_spec =
             MlpSpec { input: obs_dim, hidden: hidden.to_vec(), output: act_dim, activation: OutputActivation::Tanh };
@@ -209,6 +212,10 @@ impl ActorCritic {
         let actor = Mlp::new(&(&root / "actor"), &actor_spec, 0.01);
         let critic = Mlp::new(&(&root / "critic"), &critic_spec, 1.0);
         let log_std = root.var("log_std", &[act_dim as i64], nn::Init::Const(init_log_std));
+        let bias: Vec<f32> = init_mean.iter().map(|m| m.clamp(-0.99, 0.99).atanh()).collect();
+        if let Some(mut b) = vs.variables().get(&format!("actor.l{}.bias", hidden.len())).map(Tensor::shallow_clone) {
+            tch::no_grad(|| b.copy_(&Tensor::from_slice(&bias)));
+        }
         Self { vs, actor, critic, log_std, actor_spec, critic_spec }
     }
 }
@@ -292,11 +299,12 @@ struct Rollout {
 }
 
 impl Ppo {
-    /// A fresh learner for observations of `obs_dim` values and `act_dim` actions.
-    pub fn new(cfg: PpoConfig, obs_dim: usize, act_dim: usize) -> Result<Self, LearnError> {
+    /// A fresh learner for observations of `obs_dim` values whose policy mean starts at `init_mean`
+    /// (one value per action).
+    pub fn new(cfg: PpoConfig, obs_dim: usize, init_mean: &[f32]) -> Result<Self, LearnError> {
         cfg.validate()?;
         let net =
-            crate::with_torch_seed(cfg.seed, || ActorCritic::new(obs_dim, act_dim, &cfg.hidden, cfg.init_log_std));
+            crate::with_torch_seed(cfg.seed, || ActorCritic::new(obs_dim, init_mean, &cfg.hidden, cfg.init_log_std));
         let adam = Adam::new(net.vs.variables().into_iter().collect(), 1e-5);
         Ok(Self {
             cfg,
@@ -608,7 +616,7 @@ impl Ppo {
     /// shapes must match).
     pub fn resume(cfg: PpoConfig, c: &Checkpoint, path: &std::path::Path) -> Result<Self, LearnError> {
         let spec = crate::teacher::actor_spec(c, path)?;
-        let mut ppo = Self::new(cfg, spec.input, spec.output)?;
+        let mut ppo = Self::new(cfg, spec.input, &vec![0.0; spec.output])?;
         if ppo.net.actor_spec != spec {
             return Err(LearnError::Checkpoint {
                 path: path.to_path_buf(),
@@ -789,7 +797,7 @@ mod tests {
         for inference in [RolloutInference::Rust, RolloutInference::Torch] {
             let cfg = reach_cfg(inference);
             let mut task = Reach::new(cfg.n_envs);
-            let mut ppo = Ppo::new(cfg.clone(), 2, 1).unwrap();
+            let mut ppo = Ppo::new(cfg.clone(), 2, &[0.0]).unwrap();
             let first = ppo.iterate(&mut task).unwrap().mean_return;
             let mut last = Vec::new();
             for _ in 1..cfg.updates {
@@ -807,11 +815,11 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("evpilot-ppo-resume-{}", std::process::id()));
         let path = dir.join("ckpt.safetensors");
         let mut task = Reach::new(cfg.n_envs);
-        let mut straight = Ppo::new(cfg.clone(), 2, 1).unwrap();
+        let mut straight = Ppo::new(cfg.clone(), 2, &[0.0]).unwrap();
         for _ in 0..4 {
             straight.iterate(&mut task).unwrap();
         }
-        let mut first = Ppo::new(cfg.clone(), 2, 1).unwrap();
+        let mut first = Ppo::new(cfg.clone(), 2, &[0.0]).unwrap();
         for _ in 0..2 {
             first.iterate(&mut task).unwrap();
         }

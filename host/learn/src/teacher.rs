@@ -103,3 +103,58 @@ pub fn get_norm(c: &Checkpoint, prefix: &str) -> Result<RunningNorm, LearnError>
     }
     Ok(RunningNorm { mean, var, count: cc[0], clip: cc[1] })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ppo::{Ppo, PpoConfig};
+    use evpilot_sim::{EnvModel, SimConfig};
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("evpilot-teacher-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    fn fresh(obs_dim: usize) -> Ppo {
+        let cfg = PpoConfig { hidden: vec![16, 16], n_envs: 2, rollout_steps: 4, minibatches: 1, ..Default::default() };
+        let mut ppo = Ppo::new(cfg, obs_dim, &[0.1, 0.0, 0.0, 0.0]).unwrap();
+        ppo.obs_norm.update(&(0..obs_dim * 3).map(|i| (i % 7) as f32).collect::<Vec<_>>());
+        ppo
+    }
+
+    #[test]
+    fn save_then_load_gives_identical_actions() {
+        let model = EnvModel::new(SimConfig::default()).unwrap();
+        let ppo = fresh(model.obs_dim());
+        let dir = tmp("roundtrip");
+        let path = dir.join("t.safetensors");
+        ppo.checkpoint().unwrap().save(&path).unwrap();
+        let mut a = ppo.policy().unwrap();
+        let mut b = TeacherPolicy::load(&path).unwrap();
+        let obs: Vec<f32> = (0..model.obs_dim()).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        assert_eq!(a.action(&obs), b.action(&obs));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn bad_paths_and_mismatched_observations_are_clear_errors() {
+        let dir = tmp("errors");
+        let missing = TeacherPolicy::load(&dir.join("nope.safetensors")).unwrap_err().to_string();
+        assert!(missing.contains("nope.safetensors"), "{missing}");
+        let mut cfg = SimConfig::default();
+        cfg.sensor.n_bins = 12;
+        let model = EnvModel::new(cfg).unwrap();
+        let path = dir.join("narrow.safetensors");
+        fresh(33).checkpoint().unwrap().save(&path).unwrap();
+        let policy = TeacherPolicy::load(&path).unwrap();
+        let err = policy.check_obs_dim(model.obs_dim()).unwrap_err().to_string();
+        assert!(err.contains("33") && err.contains(&model.obs_dim().to_string()), "{err}");
+        let mut other = Checkpoint::load(&path).unwrap();
+        other.metadata.insert("format".into(), "something-else".into());
+        other.save(&path).unwrap();
+        let err = TeacherPolicy::load(&path).unwrap_err().to_string();
+        assert!(err.contains("teacher checkpoint"), "{err}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

@@ -1,0 +1,166 @@
+//! `evpilot teacher`: trains the PPO state teacher of a run config into `runs/<name>/teacher/`, with a
+//! progress bar, and `evpilot eval`: flies a policy checkpoint on the test forests.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use evpilot_learn::eval::{self, EvalCase};
+use evpilot_learn::teacher::TeacherPolicy;
+use evpilot_learn::teacher_train::{self, TeacherFiles};
+use evpilot_sim::{EnvModel, Policy};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::pipeline::{PipelineConfig, Stage};
+
+/// Arguments of `evpilot teacher`.
+#[derive(Debug, clap::Args)]
+pub struct TeacherArgs {
+    /// Run config (TOML), e.g. `configs/quick.toml`.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Directory that holds run directories.
+    #[arg(long, default_value = "runs")]
+    pub runs_dir: PathBuf,
+    /// Continue from the last checkpoint of an interrupted run instead of starting over.
+    #[arg(long)]
+    pub resume: bool,
+    /// Train again even when a teacher exists for the same config hash.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Runs `evpilot teacher`.
+pub fn run(args: &TeacherArgs) -> Result<()> {
+    let cfg = PipelineConfig::load(&args.config)?;
+    let run_dir = args.runs_dir.join(&cfg.name);
+    let path = teacher_stage(&cfg, &run_dir, args.resume, args.force)?;
+    println!("teacher: {}", path.display());
+    Ok(())
+}
+
+/// Trains the teacher unless it exists for the config hash; returns the final checkpoint's path.
+pub fn teacher_stage(cfg: &PipelineConfig, run_dir: &Path, resume: bool, force: bool) -> Result<PathBuf> {
+    let hash = cfg.hash()?;
+    let stage = Stage::new(run_dir, "teacher", &hash);
+    let files = TeacherFiles::in_dir(&stage.dir);
+    if stage.is_done() && !force {
+        tracing::info!("stage teacher: output exists for config {hash}, skipped");
+        return Ok(files.teacher);
+    }
+    let model = EnvModel::new(cfg.sim.clone())?;
+    let t = &cfg.teacher;
+    let bar = ProgressBar::new(t.ppo.updates as u64).with_style(
+        ProgressStyle::with_template("teacher {bar:30} {pos}/{len} updates [{elapsed} < {eta}] {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut last_eval = String::new();
+    let policy = teacher_train::train(&model, t, &stage.dir, resume, &mut |row| {
+        let s = &row.stats;
+        if let Some(e) = row.eval {
+            last_eval = format!(" | test success {:.2}/{:.2} at {:.1} m/s", e[0], e[1], e[2]);
+            tracing::info!(
+                update = s.update + 1,
+                env_steps = s.env_steps,
+                success_d004 = e[0],
+                success_d005 = e[1],
+                velocity_mps = e[2],
+                "teacher evaluation"
+            );
+        }
+        bar.set_position(s.update as u64 + 1);
+        bar.set_message(format!(
+            "return {:.1} success {:.2} speed {:.1} m/s{last_eval}",
+            s.mean_return, s.success_rate, s.mean_speed_mps
+        ));
+    })
+    .context("training the teacher")?;
+    bar.finish();
+    let report = eval_to_dir(&model, "PPO state teacher", &eval::paper_cases(), &policy, &stage.dir.join("eval"))?;
+    print!("{}", summary_lines(&report));
+    stage.mark_done()?;
+    Ok(files.teacher)
+}
+
+/// Arguments of `evpilot eval`.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Policy checkpoint (a teacher's `teacher.safetensors`).
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Run config whose simulator settings to fly with (defaults: the built-in simulator defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Forest seeds to fly instead of the paper's 20 test forests (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Vec<u64>,
+    /// Tree densities for `--seeds`, trees/m² (comma-separated; default 0.04,0.05).
+    #[arg(long, value_delimiter = ',')]
+    pub density: Vec<f64>,
+    /// Output directory for eval.json, eval.md and the per-run plots (default: next to the policy).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Runs `evpilot eval`.
+pub fn eval_cmd(args: &EvalArgs) -> Result<()> {
+    let sim = match &args.config {
+        Some(p) => PipelineConfig::load(p)?.sim,
+        None => evpilot_sim::SimConfig::default(),
+    };
+    let model = EnvModel::new(sim)?;
+    let policy =
+        TeacherPolicy::load(&args.policy).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    policy.check_obs_dim(model.obs_dim()).context("policy and simulator config disagree")?;
+    if !args.density.is_empty() && args.seeds.is_empty() {
+        anyhow::bail!("--density needs --seeds (the paper's test forests have fixed densities)");
+    }
+    if let Some(d) = args.density.iter().find(|d| !(d.is_finite() && **d >= 0.0 && **d <= 1.0)) {
+        anyhow::bail!("--density {d}: must be in [0, 1] trees/m²");
+    }
+    let cases = if args.seeds.is_empty() {
+        eval::paper_cases()
+    } else {
+        let d = if args.density.is_empty() { vec![0.04, 0.05] } else { args.density.clone() };
+        eval::custom_cases(&args.seeds, &d)
+    };
+    let out = match &args.out {
+        Some(o) => o.clone(),
+        None => args.policy.parent().unwrap_or(Path::new(".")).join("eval"),
+    };
+    let label = format!("policy {}", args.policy.display());
+    let report = eval_to_dir(&model, &label, &cases, &policy, &out)?;
+    print!("{}", summary_lines(&report));
+    println!("wrote {}/eval.json, eval.md and run plots", out.display());
+    Ok(())
+}
+
+/// Evaluates with a progress bar and writes the report and plots into `out`.
+fn eval_to_dir(
+    model: &EnvModel,
+    label: &str,
+    cases: &[EvalCase],
+    policy: &TeacherPolicy,
+    out: &Path,
+) -> Result<eval::EvalReport> {
+    let bar = ProgressBar::new(cases.len() as u64).with_style(
+        ProgressStyle::with_template("eval {bar:30} {pos}/{len} runs [{elapsed}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let make = || Box::new(policy.clone()) as Box<dyn Policy>;
+    let report = eval::evaluate_policy(model, label, cases, &make, Some(out), &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    report.write(out)?;
+    Ok(report)
+}
+
+fn summary_lines(r: &eval::EvalReport) -> String {
+    r.per_density
+        .iter()
+        .map(|s| {
+            format!(
+                "δ = {}: success {:.2} ({} runs), mean velocity {:.2} m/s, crashes {:?}\n",
+                s.density_per_m2, s.success_rate, s.runs, s.mean_velocity_mps, s.crash_causes
+            )
+        })
+        .collect()
+}

@@ -1,0 +1,195 @@
+//! The training log (one CSV row per update) and its training-curve plot (SVG): mean episode return,
+//! and training / test-forest success rates, against environment steps.
+
+use std::io::Write as _;
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use crate::error::LearnError;
+use crate::ppo::UpdateStats;
+
+/// Header of `log.csv`.
+pub const CSV_HEADER: &str = "update,env_steps,lr,episodes,mean_return,success_rate,crash_rate,mean_speed_mps,\
+mean_reward,policy_loss,value_loss,entropy,approx_kl,clip_frac,action_std,sim_s,infer_s,learn_s,wall_s,\
+eval_success_d004,eval_success_d005,eval_velocity_mps";
+
+/// One log row: an update and, every few updates, the test-forest evaluation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LogRow {
+    /// PPO statistics of the update.
+    pub stats: UpdateStats,
+    /// Wall time since training started (over resumes), s.
+    pub wall_s: f64,
+    /// Test-forest success at δ = 0.04 and 0.05 and mean velocity, when evaluated.
+    pub eval: Option<[f64; 3]>,
+}
+
+impl LogRow {
+    /// The CSV line (no newline).
+    pub fn csv(&self) -> String {
+        let s = &self.stats;
+        let eval = self.eval.map_or(",,".to_owned(), |e| format!("{:.3},{:.3},{:.3}", e[0], e[1], e[2]));
+        format!(
+            "{},{},{:e},{},{:.4},{:.4},{:.4},{:.3},{:.5},{:.5},{:.5},{:.4},{:.5},{:.4},{:.4},{:.3},{:.3},{:.3},{:.1},{eval}",
+            s.update,
+            s.env_steps,
+            s.lr,
+            s.episodes,
+            s.mean_return,
+            s.success_rate,
+            s.crash_rate,
+            s.mean_speed_mps,
+            s.mean_reward,
+            s.policy_loss,
+            s.value_loss,
+            s.entropy,
+            s.approx_kl,
+            s.clip_frac,
+            s.action_std,
+            s.sim_s,
+            s.infer_s,
+            s.learn_s,
+            self.wall_s
+        )
+    }
+}
+
+/// Appends rows to a CSV log, creating it with its header.
+pub fn append(path: &Path, rows: &[LogRow]) -> Result<(), LearnError> {
+    let io = |source| LearnError::Io { path: path.to_path_buf(), source };
+    let new = !path.exists();
+    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(io)?;
+    if new {
+        writeln!(f, "{CSV_HEADER}").map_err(io)?;
+    }
+    for r in rows {
+        writeln!(f, "{}", r.csv()).map_err(io)?;
+    }
+    f.flush().map_err(io)
+}
+
+/// Keeps the header and the rows with `update < keep_below` (for resuming from an older checkpoint).
+pub fn truncate(path: &Path, keep_below: usize) -> Result<(), LearnError> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: Vec<&str> = text
+        .lines()
+        .enumerate()
+        .filter(|(i, l)| {
+            *i == 0 || l.split(',').next().and_then(|u| u.parse::<usize>().ok()).is_some_and(|u| u < keep_below)
+        })
+        .map(|(_, l)| l)
+        .collect();
+    std::fs::write(path, kept.join("\n") + "\n").map_err(|source| LearnError::Io { path: path.to_path_buf(), source })
+}
+
+/// Series read back from `log.csv`: (env steps, mean return, train success, eval successes).
+struct Series {
+    ret: Vec<(f64, f64)>,
+    train_success: Vec<(f64, f64)>,
+    eval: [Vec<(f64, f64)>; 2],
+}
+
+fn read(path: &Path) -> Result<Series, LearnError> {
+    let text = std::fs::read_to_string(path).map_err(|source| LearnError::Io { path: path.to_path_buf(), source })?;
+    let mut s = Series { ret: Vec::new(), train_success: Vec::new(), eval: [Vec::new(), Vec::new()] };
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let num = |k: usize| f.get(k).and_then(|v| v.parse::<f64>().ok());
+        let (Some(x), Some(episodes)) = (num(1), num(3)) else { continue };
+        let x = x / 1e6;
+        if episodes > 0.0 {
+            s.ret.extend(num(4).map(|v| (x, v)));
+            s.train_success.extend(num(5).map(|v| (x, v)));
+        }
+        for (k, e) in s.eval.iter_mut().enumerate() {
+            e.extend(num(19 + k).map(|v| (x, v)));
+        }
+    }
+    Ok(s)
+}
+
+/// Draws the training curve of `log_csv` into `out_svg`.
+pub fn plot(log_csv: &Path, out_svg: &Path, title: &str) -> Result<(), LearnError> {
+    let s = read(log_csv)?;
+    draw(&s, out_svg, title)
+        .map_err(|e| LearnError::Io { path: out_svg.to_path_buf(), source: std::io::Error::other(e.to_string()) })
+}
+
+fn draw(s: &Series, out: &Path, title: &str) -> Result<(), Box<dyn std::error::Error>> {
+    let x_max = s.ret.iter().map(|p| p.0).fold(1e-3, f64::max);
+    let root = SVGBackend::new(out, (900, 700)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let root = root.titled(title, ("sans-serif", 22))?;
+    let (top, bottom) = root.split_vertically(330);
+    let (lo, hi) = s.ret.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let (lo, hi) = if lo > hi { (0.0, 1.0) } else { (lo, hi + 1e-6) };
+    let mut c = ChartBuilder::on(&top)
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0.0..x_max, lo..hi)?;
+    c.configure_mesh().x_desc("environment steps [M]").y_desc("mean episode return").draw()?;
+    c.draw_series(LineSeries::new(s.ret.iter().copied(), BLUE.stroke_width(2)))?;
+    let mut c = ChartBuilder::on(&bottom)
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0.0..x_max, 0.0..1.05)?;
+    c.configure_mesh().x_desc("environment steps [M]").y_desc("success rate").draw()?;
+    c.draw_series(LineSeries::new(s.train_success.iter().copied(), BLUE.mix(0.6).stroke_width(1)))?
+        .label("training episodes")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    for (e, (colour, label)) in s.eval.iter().zip([(GREEN, "test forests δ = 0.04"), (RED, "test forests δ = 0.05")])
+    {
+        c.draw_series(LineSeries::new(e.iter().copied(), colour.stroke_width(2)))?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        c.draw_series(e.iter().map(|&p| Circle::new(p, 3, colour.filled())))?;
+    }
+    c.configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn log_round_trips_truncates_and_plots() {
+        let dir = std::env::temp_dir().join(format!("evpilot-curve-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("log.csv");
+        let rows: Vec<LogRow> = (0..6)
+            .map(|u| LogRow {
+                stats: UpdateStats {
+                    update: u,
+                    env_steps: 1000 * (u as u64 + 1),
+                    episodes: 3,
+                    mean_return: u as f64,
+                    ..Default::default()
+                },
+                wall_s: u as f64,
+                eval: (u % 2 == 1).then_some([0.5, 0.4, 7.0]),
+            })
+            .collect();
+        append(&log, &rows[..3]).unwrap();
+        append(&log, &rows[3..]).unwrap();
+        let text = std::fs::read_to_string(&log).unwrap();
+        assert_eq!(text.lines().count(), 7);
+        assert_eq!(text.lines().next().unwrap().split(',').count(), rows[0].csv().split(',').count());
+        let s = read(&log).unwrap();
+        assert_eq!(s.ret.len(), 6);
+        assert_eq!(s.eval[0], vec![(0.002, 0.5), (0.004, 0.5), (0.006, 0.5)]);
+        truncate(&log, 4).unwrap();
+        assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 5);
+        plot(&log, &dir.join("curve.svg"), "test").unwrap();
+        assert!(std::fs::read_to_string(dir.join("curve.svg")).unwrap().contains("<svg"));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

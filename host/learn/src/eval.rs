@@ -1,0 +1,339 @@
+//! The evaluation harness every stage uses: fly a policy on the paper's 20 test forests (or on forests
+//! from user-given seeds and densities), one episode each, in parallel; summarise success rate, mean
+//! velocity, mean distance before a crash and crash causes per density; write JSON, markdown, one
+//! trajectory CSV and one top-down plot per run.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use evpilot_sim::plot::{Flight, top_down_svg};
+use evpilot_sim::testset::{self, TestForest};
+use evpilot_sim::trajectory::{self, Sample};
+use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::LearnError;
+
+/// One evaluation episode: a forest (density, seed) flown from the test-set start with the test-set
+/// command.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EvalCase {
+    /// Index in the case list (the test-forest index for the paper's set).
+    pub index: usize,
+    /// Tree density δ, trees/m².
+    pub density_per_m2: f64,
+    /// Forest seed.
+    pub seed: u64,
+}
+
+impl EvalCase {
+    /// The scenario of this case under `model` (start and command as the paper's test set).
+    pub fn scenario(&self, model: &EnvModel) -> Scenario {
+        testset::scenario(
+            model,
+            &TestForest { index: self.index, density_per_m2: self.density_per_m2, seed: self.seed },
+        )
+    }
+}
+
+/// The paper's 20 test forests.
+pub fn paper_cases() -> Vec<EvalCase> {
+    testset::test_forests()
+        .into_iter()
+        .map(|t| EvalCase { index: t.index, density_per_m2: t.density_per_m2, seed: t.seed })
+        .collect()
+}
+
+/// Every combination of `densities` × `seeds`, in that order.
+pub fn custom_cases(seeds: &[u64], densities: &[f64]) -> Vec<EvalCase> {
+    densities
+        .iter()
+        .flat_map(|&d| seeds.iter().map(move |&s| (d, s)))
+        .enumerate()
+        .map(|(index, (density_per_m2, seed))| EvalCase { index, density_per_m2, seed })
+        .collect()
+}
+
+/// Result of one episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunResult {
+    /// Case index.
+    pub index: usize,
+    /// Tree density, trees/m².
+    pub density_per_m2: f64,
+    /// Forest seed.
+    pub seed: u64,
+    /// More than the success distance along the command without a crash.
+    pub success: bool,
+    /// How it ended (`tree`, `ground`, `ceiling`, `wall`, `success`, `time-limit`).
+    pub end: String,
+    /// Distance along the command, m.
+    pub progress_m: f64,
+    /// Mean speed, m/s.
+    pub mean_speed_mps: f64,
+    /// Episode length, control steps.
+    pub steps: u32,
+}
+
+/// Summary of the runs at one density.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DensitySummary {
+    /// Tree density, trees/m².
+    pub density_per_m2: f64,
+    /// Number of runs.
+    pub runs: usize,
+    /// Fraction of successful runs.
+    pub success_rate: f64,
+    /// Mean over runs of the mean speed, m/s (the paper's "mean velocity").
+    pub mean_velocity_mps: f64,
+    /// Mean distance along the command of the runs that crashed, m (`None` without crashes).
+    pub mean_distance_before_crash_m: Option<f64>,
+    /// Crash causes and their counts.
+    pub crash_causes: BTreeMap<String, usize>,
+}
+
+/// Everything one evaluation produced.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// What was flown.
+    pub policy: String,
+    /// Commanded speed, m/s.
+    pub command_speed_mps: f64,
+    /// Per-density summaries, in ascending density.
+    pub per_density: Vec<DensitySummary>,
+    /// Every run.
+    pub runs: Vec<RunResult>,
+}
+
+/// How one case is flown: samples (start included) and the episode statistics.
+pub type FlyFn<'a> = dyn Fn(&EvalCase, Scenario) -> Result<(Vec<Sample>, EpisodeStats), LearnError> + Sync + 'a;
+
+/// Flies every case with `fly` in parallel; writes `runNN.csv` and `runNN.svg` into `out_dir` if given.
+pub fn evaluate_with(
+    model: &EnvModel,
+    policy: &str,
+    cases: &[EvalCase],
+    fly: &FlyFn<'_>,
+    out_dir: Option<&Path>,
+    on_done: &(dyn Fn() + Sync),
+) -> Result<EvalReport, LearnError> {
+    if let Some(dir) = out_dir {
+        std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: dir.to_path_buf(), source })?;
+    }
+    let success_m = model.cfg.task.success_distance_m;
+    let runs = cases
+        .par_iter()
+        .map(|case| {
+            let scenario = case.scenario(model);
+            let forest = out_dir.map(|_| scenario.forest.clone());
+            let (samples, stats) = fly(case, scenario)?;
+            if let (Some(dir), Some(forest)) = (out_dir, forest) {
+                write_run(dir, case, &forest, &samples, &stats)?;
+            }
+            on_done();
+            Ok(RunResult {
+                index: case.index,
+                density_per_m2: case.density_per_m2,
+                seed: case.seed,
+                success: stats.success(success_m),
+                end: stats.end_label().to_owned(),
+                progress_m: stats.progress_m,
+                mean_speed_mps: stats.mean_speed_mps(),
+                steps: stats.steps,
+            })
+        })
+        .collect::<Result<Vec<_>, LearnError>>()?;
+    Ok(EvalReport {
+        policy: policy.to_owned(),
+        command_speed_mps: model.cfg.task.eval_speed_mps,
+        per_density: summarise(&runs),
+        runs,
+    })
+}
+
+/// [`evaluate_with`] for a [`Policy`] flying the simulator directly; `make_policy` gives each parallel
+/// flight its own instance.
+pub fn evaluate_policy(
+    model: &EnvModel,
+    policy: &str,
+    cases: &[EvalCase],
+    make_policy: &(dyn Fn() -> Box<dyn Policy> + Sync),
+    out_dir: Option<&Path>,
+    on_done: &(dyn Fn() + Sync),
+) -> Result<EvalReport, LearnError> {
+    let fly = |_: &EvalCase, scenario: Scenario| {
+        let mut env = Env::new(model.clone(), scenario);
+        let samples = env.fly(make_policy().as_mut())?;
+        Ok((samples, env.state().stats))
+    };
+    evaluate_with(model, policy, cases, &fly, out_dir, on_done)
+}
+
+fn write_run(
+    dir: &Path,
+    case: &EvalCase,
+    forest: &evpilot_sim::forest::Forest,
+    samples: &[Sample],
+    stats: &EpisodeStats,
+) -> Result<(), LearnError> {
+    let name = format!("run{:02}", case.index);
+    let csv = dir.join(format!("{name}.csv"));
+    trajectory::write_csv(&csv, samples).map_err(|source| LearnError::Io { path: csv, source })?;
+    let crashed = stats.done.is_some_and(|d| d.is_crash());
+    let title = format!("run {} (δ = {}, seed {}): {}", case.index, case.density_per_m2, case.seed, stats.end_label());
+    let svg = dir.join(format!("{name}.svg"));
+    top_down_svg(&svg, &title, forest, &[Flight { samples, crashed }])
+        .map_err(|e| LearnError::Io { path: svg, source: std::io::Error::other(e.to_string()) })
+}
+
+fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
+    let mut densities: Vec<f64> = runs.iter().map(|r| r.density_per_m2).collect();
+    densities.sort_by(f64::total_cmp);
+    densities.dedup();
+    densities
+        .into_iter()
+        .map(|d| {
+            let rs: Vec<&RunResult> = runs.iter().filter(|r| r.density_per_m2 == d).collect();
+            let n = rs.len() as f64;
+            let crashed: Vec<&&RunResult> = rs.iter().filter(|r| is_crash_label(&r.end)).collect();
+            let mut crash_causes = BTreeMap::new();
+            for r in &crashed {
+                *crash_causes.entry(r.end.clone()).or_insert(0) += 1;
+            }
+            DensitySummary {
+                density_per_m2: d,
+                runs: rs.len(),
+                success_rate: rs.iter().filter(|r| r.success).count() as f64 / n,
+                mean_velocity_mps: rs.iter().map(|r| r.mean_speed_mps).sum::<f64>() / n,
+                mean_distance_before_crash_m: (!crashed.is_empty())
+                    .then(|| crashed.iter().map(|r| r.progress_m).sum::<f64>() / crashed.len() as f64),
+                crash_causes,
+            }
+        })
+        .collect()
+}
+
+fn is_crash_label(end: &str) -> bool {
+    matches!(end, "tree" | "ground" | "ceiling" | "wall")
+}
+
+impl EvalReport {
+    /// Success rate and mean velocity at `density` (the paper's table cells), if it was evaluated.
+    pub fn at(&self, density: f64) -> Option<&DensitySummary> {
+        self.per_density.iter().find(|s| s.density_per_m2 == density)
+    }
+
+    /// The report as markdown: the summary table, then one row per run.
+    pub fn markdown(&self) -> String {
+        let mut m = String::new();
+        let _ = writeln!(m, "# Evaluation: {}\n\nCommand +x at {} m/s.\n", self.policy, self.command_speed_mps);
+        let _ = writeln!(
+            m,
+            "| δ [trees/m²] | Runs | Success rate | Mean velocity [m/s] | Mean distance before crash [m] | Crash causes |"
+        );
+        let _ = writeln!(m, "|---|---|---|---|---|---|");
+        for s in &self.per_density {
+            let dist = s.mean_distance_before_crash_m.map_or("–".to_owned(), |d| format!("{d:.1}"));
+            let causes: Vec<String> = s.crash_causes.iter().map(|(k, v)| format!("{k} {v}")).collect();
+            let causes = if causes.is_empty() { "–".to_owned() } else { causes.join(", ") };
+            let _ = writeln!(
+                m,
+                "| {} | {} | {:.2} | {:.2} | {dist} | {causes} |",
+                s.density_per_m2, s.runs, s.success_rate, s.mean_velocity_mps
+            );
+        }
+        let _ = writeln!(
+            m,
+            "\n| Run | δ | Seed | End | Progress [m] | Mean speed [m/s] | Steps |\n|---|---|---|---|---|---|---|"
+        );
+        for r in &self.runs {
+            let _ = writeln!(
+                m,
+                "| {} | {} | {} | {} | {:.1} | {:.2} | {} |",
+                r.index, r.density_per_m2, r.seed, r.end, r.progress_m, r.mean_speed_mps, r.steps
+            );
+        }
+        m
+    }
+
+    /// Reads an `eval.json` written by [`EvalReport::write`].
+    pub fn read(path: &Path) -> Result<Self, LearnError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| LearnError::Io { path: path.to_path_buf(), source })?;
+        serde_json::from_str(&text)
+            .map_err(|e| LearnError::Io { path: path.to_path_buf(), source: std::io::Error::other(e.to_string()) })
+    }
+
+    /// Writes `eval.json` and `eval.md` into `dir`.
+    pub fn write(&self, dir: &Path) -> Result<(), LearnError> {
+        std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: dir.to_path_buf(), source })?;
+        let json = serde_json::to_string_pretty(self).map_err(|e| LearnError::Io {
+            path: dir.join("eval.json"),
+            source: std::io::Error::other(e.to_string()),
+        })?;
+        for (name, text) in [("eval.json", json), ("eval.md", self.markdown())] {
+            let path = dir.join(name);
+            std::fs::write(&path, text).map_err(|source| LearnError::Io { path, source })?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use evpilot_sim::SimConfig;
+    use evpilot_sim::forest::{Forest, Tree};
+
+    /// Flies straight along +x at the commanded speed with a P controller on velocity and height
+    /// (the scripted reference controller without steering).
+    fn straight() -> Box<dyn Policy> {
+        Box::new(evpilot_sim::controller::HoverAndGo { clear_m: 0.0, ..Default::default() })
+    }
+
+    fn fly_in(model: &EnvModel, trees: Vec<Tree>) -> RunResult {
+        let fly = |_: &EvalCase, mut scenario: Scenario| {
+            scenario.forest = Forest::from_trees(&model.cfg.world, trees.clone());
+            let mut env = Env::new(model.clone(), scenario);
+            let samples = env.fly(straight().as_mut())?;
+            Ok((samples, env.state().stats))
+        };
+        let case = EvalCase { index: 0, density_per_m2: 0.04, seed: 1 };
+        let report = evaluate_with(model, "straight", &[case], &fly, None, &|| ()).unwrap();
+        report.runs[0].clone()
+    }
+
+    #[test]
+    fn straight_flight_succeeds_in_an_empty_forest_and_crashes_into_a_tree() {
+        let model = EnvModel::new(SimConfig::default()).unwrap();
+        let free = fly_in(&model, Vec::new());
+        assert!(free.success && free.end == "success", "{free:?}");
+        let [x, y, _] = model.start_position();
+        let blocked = fly_in(&model, vec![Tree { x_m: x + 15.0, y_m: y, radius_m: 0.5 }]);
+        assert!(!blocked.success && blocked.end == "tree", "{blocked:?}");
+        assert!((13.0..15.0).contains(&blocked.progress_m), "{blocked:?}");
+    }
+
+    #[test]
+    fn summary_counts_crash_causes_per_density() {
+        let run = |d, end: &str, success, progress_m| RunResult {
+            index: 0,
+            density_per_m2: d,
+            seed: 0,
+            success,
+            end: end.into(),
+            progress_m,
+            mean_speed_mps: 2.0,
+            steps: 10,
+        };
+        let runs = [run(0.05, "tree", false, 10.0), run(0.04, "success", true, 41.0), run(0.05, "ground", false, 20.0)];
+        let s = summarise(&runs);
+        assert_eq!(s.len(), 2);
+        assert_eq!((s[0].density_per_m2, s[0].success_rate, s[0].mean_distance_before_crash_m), (0.04, 1.0, None));
+        assert_eq!(s[1].success_rate, 0.0);
+        assert_eq!(s[1].mean_distance_before_crash_m, Some(15.0));
+        assert_eq!(s[1].crash_causes, BTreeMap::from([("ground".into(), 1), ("tree".into(), 1)]));
+    }
+}
