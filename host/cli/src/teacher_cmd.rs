@@ -57,14 +57,14 @@ pub fn teacher_stage(cfg: &PipelineConfig, run_dir: &Path, resume: bool, force: 
     let policy = teacher_train::train(&model, t, &stage.dir, resume, &mut |row| {
         let s = &row.stats;
         if let Some(e) = row.eval {
-            last_eval = format!(" | test success {:.2}/{:.2} at {:.1} m/s", e[0], e[1], e[2]);
+            last_eval = format!(" | validation success {:.2}/{:.2} at {:.1} m/s", e[0], e[1], e[2]);
             tracing::info!(
                 update = s.update + 1,
                 env_steps = s.env_steps,
                 success_d004 = e[0],
                 success_d005 = e[1],
                 velocity_mps = e[2],
-                "teacher evaluation"
+                "teacher validation"
             );
         }
         bar.set_position(s.update as u64 + 1);

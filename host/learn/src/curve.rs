@@ -1,5 +1,5 @@
 //! The training log (one CSV row per update) and its training-curve plot (SVG): mean episode return,
-//! and training / test-forest success rates, against environment steps.
+//! and training / validation-forest success rates, against environment steps.
 
 use std::io::Write as _;
 use std::path::Path;
@@ -12,7 +12,7 @@ use crate::ppo::UpdateStats;
 /// Header of `log.csv`.
 pub const CSV_HEADER: &str = "update,env_steps,lr,episodes,mean_return,success_rate,crash_rate,mean_speed_mps,\
 mean_reward,policy_loss,value_loss,entropy,approx_kl,clip_frac,action_std,sim_s,infer_s,learn_s,wall_s,\
-eval_success_d004,eval_success_d005,eval_velocity_mps";
+val_success_d004,val_success_d005,val_velocity_mps";
 
 /// One log row: an update and, every few updates, the test-forest evaluation.
 #[derive(Clone, Debug, PartialEq)]
@@ -21,7 +21,7 @@ pub struct LogRow {
     pub stats: UpdateStats,
     /// Wall time since training started (over resumes), s.
     pub wall_s: f64,
-    /// Test-forest success at δ = 0.04 and 0.05 and mean velocity, when evaluated.
+    /// Validation-forest success at δ = 0.04 and 0.05 and mean velocity, when evaluated.
     pub eval: Option<[f64; 3]>,
 }
 
@@ -140,7 +140,8 @@ fn draw(s: &Series, out: &Path, title: &str) -> Result<(), Box<dyn std::error::E
     c.draw_series(LineSeries::new(s.train_success.iter().copied(), BLUE.mix(0.6).stroke_width(1)))?
         .label("training episodes")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    for (e, (colour, label)) in s.eval.iter().zip([(GREEN, "test forests δ = 0.04"), (RED, "test forests δ = 0.05")])
+    for (e, (colour, label)) in
+        s.eval.iter().zip([(GREEN, "validation forests δ = 0.04"), (RED, "validation forests δ = 0.05")])
     {
         c.draw_series(LineSeries::new(e.iter().copied(), colour.stroke_width(2)))?
             .label(label)

@@ -1,9 +1,11 @@
 //! Training the state teacher (`evpilot teacher`): PPO on the vectorised forest environments, one log
-//! row per update, a test-forest evaluation every `eval_every` updates, a resumable checkpoint every
-//! `checkpoint_every` updates, and at the end the final checkpoint and the training-curve plot.
+//! row per update, an evaluation on the 20 validation forests (never the test forests) every
+//! `eval_every` updates that keeps the best checkpoint so far, a resumable checkpoint every
+//! `checkpoint_every` updates, and at the end the teacher (the best validation checkpoint) and the
+//! training-curve plot.
 //!
-//! Files in the output directory: `last.safetensors` (resume point), `teacher.safetensors` (final),
-//! `log.csv`, `curve.svg`.
+//! Files in the output directory: `last.safetensors` (resume point), `best.safetensors` (best
+//! validation score), `teacher.safetensors` (the final teacher), `log.csv`, `curve.svg`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -25,7 +27,7 @@ use crate::teacher::TeacherPolicy;
 pub struct TeacherConfig {
     /// PPO hyperparameters.
     pub ppo: PpoConfig,
-    /// Evaluate on the 20 test forests every this many updates (and after the last).
+    /// Evaluate on the 20 validation forests every this many updates (and after the last).
     pub eval_every: usize,
     /// Write the resume checkpoint every this many updates (and after the last).
     pub checkpoint_every: usize,
@@ -56,6 +58,8 @@ impl TeacherConfig {
 pub struct TeacherFiles {
     /// Resume checkpoint.
     pub last: PathBuf,
+    /// Best validation checkpoint.
+    pub best: PathBuf,
     /// Final checkpoint.
     pub teacher: PathBuf,
     /// Training log.
@@ -69,6 +73,7 @@ impl TeacherFiles {
     pub fn in_dir(dir: &Path) -> Self {
         Self {
             last: dir.join("last.safetensors"),
+            best: dir.join("best.safetensors"),
             teacher: dir.join("teacher.safetensors"),
             log: dir.join("log.csv"),
             curve: dir.join("curve.svg"),
@@ -76,10 +81,25 @@ impl TeacherFiles {
     }
 }
 
-/// Evaluates `policy` on the paper's 20 test forests (no files written).
-pub fn quick_eval(model: &EnvModel, policy: &TeacherPolicy) -> Result<EvalReport, LearnError> {
+/// Evaluates `policy` on the 20 validation forests (no files written).
+pub fn validate(model: &EnvModel, policy: &TeacherPolicy) -> Result<EvalReport, LearnError> {
     let make = || Box::new(policy.clone()) as Box<dyn evpilot_sim::Policy>;
-    eval::evaluate_policy(model, "teacher", &eval::paper_cases(), &make, None, &|| ())
+    eval::evaluate_policy(model, "teacher", &eval::validation_cases(), &make, None, &|| ())
+}
+
+/// Checkpoint ranking: mean success over the densities, then mean velocity.
+fn score(r: &EvalReport) -> (f64, f64) {
+    let n = r.per_density.len().max(1) as f64;
+    (
+        r.per_density.iter().map(|s| s.success_rate).sum::<f64>() / n,
+        r.per_density.iter().map(|s| s.mean_velocity_mps).sum::<f64>() / n,
+    )
+}
+
+fn best_score(path: &Path) -> Option<(f64, f64)> {
+    let c = Checkpoint::load(path).ok()?;
+    let p = |k: &str| c.metadata.get(k).and_then(|v| v.parse().ok());
+    Some((p("val_success")?, p("val_velocity_mps")?))
 }
 
 /// Trains (or, with `resume`, continues from `last.safetensors`) until `cfg.ppo.updates`; calls
@@ -94,7 +114,9 @@ pub fn train(
     cfg.validate()?;
     std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: dir.to_path_buf(), source })?;
     let files = TeacherFiles::in_dir(dir);
-    let (mut ppo, wall_offset_s) = if resume && files.last.exists() {
+    let resuming = resume && files.last.exists();
+    let mut best = if resuming { best_score(&files.best) } else { None };
+    let (mut ppo, wall_offset_s) = if resuming {
         let c = Checkpoint::load(&files.last)?;
         let ppo = Ppo::resume(cfg.ppo.clone(), &c, &files.last)?;
         let wall = c.metadata.get("wall_s").and_then(|w| w.parse().ok()).unwrap_or(0.0);
@@ -103,37 +125,50 @@ pub fn train(
         (ppo, wall)
     } else {
         let _ = std::fs::remove_file(&files.log);
+        let _ = std::fs::remove_file(&files.best);
         (Ppo::new(cfg.ppo.clone(), model.obs_dim(), &model.hover_action())?, 0.0)
     };
     let mut task = ForestTask::new(model.clone(), cfg.ppo.n_envs);
     let t0 = Instant::now();
     let wall = |t0: &Instant| wall_offset_s + t0.elapsed().as_secs_f64();
-    let save = |ppo: &Ppo, wall_s: f64, path: &Path| -> Result<(), LearnError> {
+    let save = |ppo: &Ppo, wall_s: f64, val: Option<(f64, f64)>, path: &Path| -> Result<(), LearnError> {
         let mut c = ppo.checkpoint()?;
         c.metadata.insert("wall_s".into(), format!("{wall_s:.3}"));
+        if let Some((success, velocity)) = val {
+            c.metadata.insert("val_success".into(), success.to_string());
+            c.metadata.insert("val_velocity_mps".into(), velocity.to_string());
+        }
         c.save(path)
     };
     while ppo.update < cfg.ppo.updates {
         let stats = ppo.iterate(&mut task)?;
         let done = stats.update + 1;
         let last = done == cfg.ppo.updates;
-        let eval = if done % cfg.eval_every == 0 || last {
-            let r = quick_eval(model, &ppo.policy()?)?;
-            let at = |d| r.at(d).map_or(0.0, |s| s.success_rate);
-            let vel =
-                r.per_density.iter().map(|s| s.mean_velocity_mps).sum::<f64>() / r.per_density.len().max(1) as f64;
-            Some([at(0.04), at(0.05), vel])
+        let val = if done % cfg.eval_every == 0 || last {
+            let r = validate(model, &ppo.policy()?)?;
+            Some((r.clone(), score(&r)))
         } else {
             None
         };
+        let eval = val.as_ref().map(|(r, (_, vel))| {
+            let at = |d| r.at(d).map_or(0.0, |s| s.success_rate);
+            [at(0.04), at(0.05), *vel]
+        });
         let row = LogRow { stats, wall_s: wall(&t0), eval };
+        if let Some((_, s)) = val
+            && best.is_none_or(|b| s > b)
+        {
+            best = Some(s);
+            save(&ppo, row.wall_s, Some(s), &files.best)?;
+        }
         curve::append(&files.log, std::slice::from_ref(&row))?;
         on_update(&row);
         if done % cfg.checkpoint_every == 0 || last {
-            save(&ppo, row.wall_s, &files.last)?;
+            save(&ppo, row.wall_s, None, &files.last)?;
         }
     }
-    save(&ppo, wall(&t0), &files.teacher)?;
+    let chosen = if files.best.exists() { &files.best } else { &files.last };
+    std::fs::copy(chosen, &files.teacher).map_err(|source| LearnError::Io { path: files.teacher.clone(), source })?;
     curve::plot(&files.log, &files.curve, "PPO state teacher")?;
-    ppo.policy()
+    TeacherPolicy::load(&files.teacher)
 }
