@@ -192,7 +192,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// The data of a float tensor, flattened, as `f32`.
 pub fn tensor_to_vec(t: &Tensor) -> Vec<f32> {
-    let t = t.detach().to_kind(tch::Kind::Float).contiguous();
+    let t = t.detach().to_device(tch::Device::Cpu).to_kind(tch::Kind::Float).contiguous();
     let n = t.numel();
     let mut v = vec![0.0f32; n];
     t.copy_data(&mut v, n);

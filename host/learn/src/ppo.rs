@@ -40,6 +40,26 @@ pub enum RolloutInference {
     Torch,
 }
 
+/// Where the learner's tensors live.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LearnDevice {
+    /// The CPU (bit-reproducible for a given thread count).
+    Cpu,
+    /// The first CUDA GPU if LibTorch finds one (build with `--features cuda`), else the CPU.
+    CudaIfAvailable,
+}
+
+impl LearnDevice {
+    /// The tch device.
+    pub fn tch(self) -> Device {
+        match self {
+            Self::Cpu => Device::Cpu,
+            Self::CudaIfAvailable => Device::cuda_if_available(),
+        }
+    }
+}
+
 /// PPO hyperparameters. Defaults follow the paper (250-step rollouts, 3-layer MLPs) and the public
 /// settings of UZH's Flightmare/agile-flight PPO (γ 0.99, λ 0.95, clip 0.2, lr 3e-4, 0.5 gradient-norm
 /// clip, value coefficient 0.5); widths, env count and update count are scaled per preset.
@@ -81,6 +101,8 @@ pub struct PpoConfig {
     pub scale_rewards: bool,
     /// Rollout inference backend.
     pub inference: RolloutInference,
+    /// Learner device.
+    pub device: LearnDevice,
     /// Seed of every random choice of training.
     pub seed: u64,
 }
@@ -105,6 +127,7 @@ impl Default for PpoConfig {
             init_log_std: -1.6,
             scale_rewards: true,
             inference: RolloutInference::Rust,
+            device: LearnDevice::Cpu,
             seed: 1,
         }
     }
@@ -201,9 +224,9 @@ pub struct ActorCritic {
 impl ActorCritic {
     /// Fresh networks, initialised from the LibTorch generator; the policy mean starts at
     /// `init_mean` (e.g. the hover action) through the output bias.
-    pub fn new(obs_dim: usize, init_mean: &[f32], hidden: &[usize], init_log_std: f64) -> Self {
+    pub fn new(obs_dim: usize, init_mean: &[f32], hidden: &[usize], init_log_std: f64, device: Device) -> Self {
         let act_dim = init_mean.len();
-        let vs = nn::VarStore::new(Device::Cpu);
+        let vs = nn::VarStore::new(device);
         let actor_spec =
             MlpSpec { input: obs_dim, hidden: hidden.to_vec(), output: act_dim, activation: OutputActivation::Tanh };
         let critic_spec =
@@ -303,8 +326,9 @@ impl Ppo {
     /// (one value per action).
     pub fn new(cfg: PpoConfig, obs_dim: usize, init_mean: &[f32]) -> Result<Self, LearnError> {
         cfg.validate()?;
-        let net =
-            crate::with_torch_seed(cfg.seed, || ActorCritic::new(obs_dim, init_mean, &cfg.hidden, cfg.init_log_std));
+        let net = crate::with_torch_seed(cfg.seed, || {
+            ActorCritic::new(obs_dim, init_mean, &cfg.hidden, cfg.init_log_std, cfg.device.tch())
+        });
         let adam = Adam::new(net.vs.variables().into_iter().collect(), 1e-5);
         Ok(Self {
             cfg,
@@ -368,7 +392,7 @@ impl Ppo {
                 );
             }
             None => tch::no_grad(|| {
-                let x = Tensor::from_slice(obs).reshape([n as i64, d as i64]);
+                let x = Tensor::from_slice(obs).reshape([n as i64, d as i64]).to_device(self.net.vs.device());
                 means.copy_from_slice(&tensor_to_vec(&self.net.actor.forward(&x)));
                 values.copy_from_slice(&tensor_to_vec(&self.net.critic.forward(&x)));
             }),
@@ -399,7 +423,8 @@ impl Ppo {
                 )
                 .collect(),
             None => tch::no_grad(|| {
-                let x = Tensor::from_slice(obs).reshape([(obs.len() / d) as i64, d as i64]);
+                let x =
+                    Tensor::from_slice(obs).reshape([(obs.len() / d) as i64, d as i64]).to_device(self.net.vs.device());
                 tensor_to_vec(&self.net.critic.forward(&x))
             }),
         }
@@ -524,11 +549,12 @@ impl Ppo {
         let (n, d, a) = (self.cfg.n_envs, self.obs_dim(), self.act_dim());
         let (adv, ret) = gae(&r.rewards, &r.values, &r.next_values, &r.cont, n, self.cfg.gamma, self.cfg.gae_lambda);
         let batch = adv.len();
-        let obs = Tensor::from_slice(&r.obs).reshape([batch as i64, d as i64]);
-        let actions = Tensor::from_slice(&r.actions).reshape([batch as i64, a as i64]);
-        let old_logp = Tensor::from_slice(&r.log_probs);
-        let adv = Tensor::from_slice(&adv);
-        let ret = Tensor::from_slice(&ret);
+        let dev = self.net.vs.device();
+        let obs = Tensor::from_slice(&r.obs).reshape([batch as i64, d as i64]).to_device(dev);
+        let actions = Tensor::from_slice(&r.actions).reshape([batch as i64, a as i64]).to_device(dev);
+        let old_logp = Tensor::from_slice(&r.log_probs).to_device(dev);
+        let adv = Tensor::from_slice(&adv).to_device(dev);
+        let ret = Tensor::from_slice(&ret).to_device(dev);
         let mb = batch / self.cfg.minibatches;
         let lr = stats.lr;
         let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
@@ -536,7 +562,7 @@ impl Ppo {
         'epochs: for _ in 0..self.cfg.epochs {
             order.shuffle(rng);
             for chunk in order.chunks_exact(mb) {
-                let idx = Tensor::from_slice(chunk);
+                let idx = Tensor::from_slice(chunk).to_device(dev);
                 let (o, act, olp, ad, rt) = (
                     obs.index_select(0, &idx),
                     actions.index_select(0, &idx),
