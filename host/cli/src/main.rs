@@ -6,6 +6,7 @@ mod bench;
 mod bench_events;
 mod bench_ppo;
 mod bench_render;
+mod dataset_cmd;
 mod events_cmd;
 mod pipeline;
 mod render_cmd;
@@ -48,6 +49,8 @@ enum Command {
     },
     /// Train the PPO state teacher of a run config into `runs/<name>/teacher/`.
     Teacher(teacher_cmd::TeacherArgs),
+    /// Render the offline event dataset with the run's teacher into `runs/<name>/dataset/` (resumes).
+    Dataset(dataset_cmd::DatasetArgs),
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
@@ -97,6 +100,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Run { config, runs_dir, force } => run::main_job(&config, &runs_dir, force),
         Command::Sim(args) => sim::run(&args),
         Command::Teacher(args) => teacher_cmd::run(&args),
+        Command::Dataset(args) => dataset_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),

@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use evpilot_learn::dataset::DatasetConfig;
 use evpilot_learn::teacher_train::TeacherConfig;
 use evpilot_sim::{EnvModel, Scenario, SimConfig, testset};
 use serde::{Deserialize, Serialize};
@@ -23,6 +24,9 @@ pub struct PipelineConfig {
     /// State-teacher (PPO) section.
     #[serde(default)]
     pub teacher: TeacherConfig,
+    /// Offline event dataset section.
+    #[serde(default)]
+    pub dataset: DatasetConfig,
 }
 
 impl PipelineConfig {
@@ -35,6 +39,7 @@ impl PipelineConfig {
         }
         cfg.sim.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.teacher.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.dataset.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -43,15 +48,63 @@ impl PipelineConfig {
         Ok(toml::to_string(self)?)
     }
 
-    /// FNV-1a 64 of the resolved TOML: the identity of a run's outputs.
+    /// FNV-1a 64 of the resolved TOML: the identity of the whole run.
     pub fn hash(&self) -> Result<String> {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in self.resolved_toml()?.bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0100_0000_01b3);
-        }
-        Ok(format!("{h:016x}"))
+        Ok(fnv1a(self.resolved_toml()?.as_bytes()))
     }
+
+    /// FNV-1a 64 of the resolved config sections a stage depends on (dotted paths such as `seed`,
+    /// `sim.world`, `teacher`): a stage is re-run only when one of its inputs changed.
+    pub fn stage_hash(&self, deps: StageDeps) -> Result<String> {
+        let all = toml::Table::try_from(self)?;
+        let mut picked = toml::Table::new();
+        for path in deps.0 {
+            let mut keys = path.split('.');
+            let mut value = keys.next().and_then(|k| all.get(k));
+            for key in keys {
+                value = value.and_then(|v| v.get(key));
+            }
+            if let Some(v) = value {
+                picked.insert((*path).to_owned(), v.clone());
+            }
+        }
+        Ok(fnv1a(toml::to_string(&picked)?.as_bytes()))
+    }
+}
+
+fn fnv1a(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+/// The config sections a stage's output depends on.
+#[derive(Clone, Copy, Debug)]
+pub struct StageDeps(pub &'static [&'static str]);
+
+impl StageDeps {
+    /// Flights of the scripted controller: the simulator without the camera.
+    pub const REFERENCE: Self =
+        Self(&["sim.quad", "sim.dynamics", "sim.world", "sim.sensor", "sim.task", "sim.reward"]);
+    /// The PPO teacher: seed, simulator without the camera, teacher.
+    pub const TEACHER: Self =
+        Self(&["seed", "sim.quad", "sim.dynamics", "sim.world", "sim.sensor", "sim.task", "sim.reward", "teacher"]);
+    /// The event dataset: everything the teacher depends on, the camera and the dataset section.
+    pub const DATASET: Self = Self(&[
+        "seed",
+        "sim.quad",
+        "sim.dynamics",
+        "sim.world",
+        "sim.sensor",
+        "sim.task",
+        "sim.reward",
+        "sim.camera",
+        "teacher",
+        "dataset",
+    ]);
 }
 
 /// A stage's output directory inside a run directory.

@@ -5,8 +5,8 @@
 //! (`evpilot_learn::eval`): `teacher`, the PPO state teacher (trained, then evaluated); `sim-eval`, the
 //! scripted hover-and-go reference controller flying the simulator directly; and `sil-msp`, the same
 //! controller flying through MSP bytes and the simulated Betaflight-style flight controller of
-//! `evpilot-hil`. The event stages (dataset, offline, online, export, sil with the blob) are added by
-//! their issues.
+//! `evpilot-hil`; then `dataset`, the offline event dataset rendered with the teacher. The later
+//! event stages (offline, online, export, sil with the blob) are added by their issues.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -22,7 +22,7 @@ use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
 use evpilot_sim::{EnvModel, Policy, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::pipeline::{PipelineConfig, Stage, write_atomic};
+use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
 use crate::teacher_cmd::teacher_stage;
 
 /// One evaluated method of the report.
@@ -47,12 +47,15 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     let mut methods =
         vec![Method { stage: "teacher", report: read_report(&teacher_eval)?, wall_s: t0.elapsed().as_secs_f64() }];
     for c in [Reference::Direct, Reference::MspLoop] {
-        methods.push(reference_stage(&cfg, &hash, &run_dir, force, c)?);
+        methods.push(reference_stage(&cfg, &run_dir, force, c)?);
     }
+    let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
+    let (dataset_dir, dataset_s) = crate::dataset_cmd::dataset_stage(&cfg, &run_dir, &teacher_path)?;
+    let dataset = evpilot_learn::dataset::Dataset::open(&dataset_dir)?;
     let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
         .ok()
         .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
-    let report = report(&cfg, &hash, &methods, teacher_wall);
+    let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s));
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
     println!("{report}");
@@ -90,8 +93,9 @@ impl Reference {
 }
 
 /// Runs (or reuses, for the same config hash) the evaluation stage of the reference controller.
-fn reference_stage(cfg: &PipelineConfig, hash: &str, run_dir: &Path, force: bool, r: Reference) -> Result<Method> {
+fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Reference) -> Result<Method> {
     let name = r.stage();
+    let hash = &cfg.stage_hash(StageDeps::REFERENCE)?;
     let stage = Stage::new(run_dir, name, hash);
     let json = stage.dir.join("eval.json");
     let wall_path = stage.dir.join("wall_s.txt");
@@ -129,7 +133,13 @@ fn reference_stage(cfg: &PipelineConfig, hash: &str, run_dir: &Path, force: bool
     Ok(Method { stage: name, report, wall_s })
 }
 
-fn report(cfg: &PipelineConfig, hash: &str, methods: &[Method], teacher_train_s: Option<f64>) -> String {
+fn report(
+    cfg: &PipelineConfig,
+    hash: &str,
+    methods: &[Method],
+    teacher_train_s: Option<f64>,
+    dataset: (&evpilot_learn::dataset::Dataset, f64),
+) -> String {
     let mut r = String::new();
     let _ = writeln!(r, "# evpilot run `{}`\n\nConfig hash `{hash}`, seed {}.\n", cfg.name, cfg.seed);
     let _ = writeln!(r, "## Test forests (paper protocol)\n");
@@ -176,5 +186,18 @@ fn report(cfg: &PipelineConfig, hash: &str, methods: &[Method], teacher_train_s:
     for m in methods.iter().filter(|m| m.stage != "teacher") {
         let _ = writeln!(r, "| {} (evaluation) | {:.2} |", m.stage, m.wall_s);
     }
+    let (ds, ds_s) = dataset;
+    let _ = writeln!(r, "| dataset (teacher rollouts + event rendering) | {ds_s:.1} |");
+    let m = &ds.manifest;
+    let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
+    let [h, w, c] = m.shapes.events_hwc;
+    let _ = writeln!(
+        r,
+        "\n## Offline event dataset\n\n{} steps in {} shards ({} envs), event stacks {h}×{w}×{c}, {:.1} MB (`dataset/`).",
+        m.total_steps(),
+        m.shards.len(),
+        m.config.n_envs,
+        bytes as f64 / 1e6
+    );
     r
 }

@@ -10,7 +10,7 @@ use evpilot_learn::teacher_train::{self, TeacherFiles};
 use evpilot_sim::{EnvModel, Policy};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::pipeline::{PipelineConfig, Stage};
+use crate::pipeline::{PipelineConfig, Stage, StageDeps};
 
 /// Arguments of `evpilot teacher`.
 #[derive(Debug, clap::Args)]
@@ -40,7 +40,7 @@ pub fn run(args: &TeacherArgs) -> Result<()> {
 
 /// Trains the teacher unless it exists for the config hash; returns the final checkpoint's path.
 pub fn teacher_stage(cfg: &PipelineConfig, run_dir: &Path, resume: bool, force: bool) -> Result<PathBuf> {
-    let hash = cfg.hash()?;
+    let hash = cfg.stage_hash(StageDeps::TEACHER)?;
     let stage = Stage::new(run_dir, "teacher", &hash);
     let files = TeacherFiles::in_dir(&stage.dir);
     if stage.is_done() && !force {

@@ -184,6 +184,11 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     ))
     .unwrap();
     table.insert("teacher".into(), teacher.into());
+    let dataset: toml::Table = toml::from_str("n_envs = 2\nsteps_per_env = 6\nshard_steps = 3\n").unwrap();
+    table.insert("dataset".into(), dataset.into());
+    let camera: toml::Table = toml::from_str("width_px = 48\nheight_px = 36\nframes_per_step = 2\nbins = 1\n").unwrap();
+    let sim = table.get_mut("sim").and_then(|s| s.as_table_mut()).unwrap();
+    sim.insert("camera".into(), camera.into());
     let path = dir.join(format!("tiny{updates}.toml"));
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     path
@@ -206,9 +211,12 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     }
     let log = std::fs::read_to_string(d.join("runs/tiny/teacher/log.csv")).unwrap();
     assert_eq!(log.lines().count(), 4, "header + one row per update");
+    let manifest = std::fs::read_to_string(d.join("runs/tiny/dataset/manifest.json")).unwrap();
+    assert_eq!(manifest.matches("\"file\"").count(), 4, "2 envs × 2 shards: {manifest}");
+    assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 3);
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 4);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -46,13 +46,14 @@ pub fn paper_cases() -> Vec<EvalCase> {
         .collect()
 }
 
-/// Base seed of the validation forests: 10 per test density, disjoint from the test forests, for
+/// Base seed of the validation forests, disjoint from the test forests, for
 /// choosing among checkpoints during training without looking at the test set.
 pub const VALIDATION_SEED_BASE: u64 = 10_000_000;
 
-/// The 20 validation forests (same densities, start and command as the test set, other seeds).
-pub fn validation_cases() -> Vec<EvalCase> {
-    let seeds: Vec<u64> = (0..testset::FORESTS_PER_DENSITY as u64).map(|i| VALIDATION_SEED_BASE + i).collect();
+/// `per_density` validation forests per test density (same start and command as the test set, other
+/// seeds).
+pub fn validation_cases(per_density: usize) -> Vec<EvalCase> {
+    let seeds: Vec<u64> = (0..per_density as u64).map(|i| VALIDATION_SEED_BASE + i).collect();
     custom_cases(&seeds, &testset::TEST_DENSITIES_PER_M2)
 }
 

@@ -534,7 +534,6 @@ impl Ppo {
         r.next_values[..(steps - 1) * n].copy_from_slice(&r.values[n..]);
         r.next_values[(steps - 1) * n..].copy_from_slice(&last_values);
         stats.infer_s += t_inf.elapsed().as_secs_f64();
-        let _ = rng;
         stats.episodes = finished;
         if finished > 0 {
             let f = finished as f64;

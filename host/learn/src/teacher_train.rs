@@ -1,5 +1,5 @@
 //! Training the state teacher (`evpilot teacher`): PPO on the vectorised forest environments, one log
-//! row per update, an evaluation on the 20 validation forests (never the test forests) every
+//! row per update, an evaluation on the validation forests (never the test forests) every
 //! `eval_every` updates that keeps the best checkpoint so far, a resumable checkpoint every
 //! `checkpoint_every` updates, and at the end the teacher (the best validation checkpoint) and the
 //! training-curve plot.
@@ -27,15 +27,17 @@ use crate::teacher::TeacherPolicy;
 pub struct TeacherConfig {
     /// PPO hyperparameters.
     pub ppo: PpoConfig,
-    /// Evaluate on the 20 validation forests every this many updates (and after the last).
+    /// Evaluate on the validation forests every this many updates (and after the last).
     pub eval_every: usize,
+    /// Validation forests per test density (the checkpoint choice is only as good as this sample).
+    pub validation_forests: usize,
     /// Write the resume checkpoint every this many updates (and after the last).
     pub checkpoint_every: usize,
 }
 
 impl Default for TeacherConfig {
     fn default() -> Self {
-        Self { ppo: PpoConfig::default(), eval_every: 25, checkpoint_every: 10 }
+        Self { ppo: PpoConfig::default(), eval_every: 25, validation_forests: 25, checkpoint_every: 10 }
     }
 }
 
@@ -81,10 +83,10 @@ impl TeacherFiles {
     }
 }
 
-/// Evaluates `policy` on the 20 validation forests (no files written).
-pub fn validate(model: &EnvModel, policy: &TeacherPolicy) -> Result<EvalReport, LearnError> {
+/// Evaluates `policy` on `per_density` validation forests per test density (no files written).
+pub fn validate(model: &EnvModel, policy: &TeacherPolicy, per_density: usize) -> Result<EvalReport, LearnError> {
     let make = || Box::new(policy.clone()) as Box<dyn evpilot_sim::Policy>;
-    eval::evaluate_policy(model, "teacher", &eval::validation_cases(), &make, None, &|| ())
+    eval::evaluate_policy(model, "teacher", &eval::validation_cases(per_density), &make, None, &|| ())
 }
 
 /// Checkpoint ranking: mean success over the densities, then mean velocity.
@@ -145,7 +147,7 @@ pub fn train(
         let done = stats.update + 1;
         let last = done == cfg.ppo.updates;
         let val = if done % cfg.eval_every == 0 || last {
-            let r = validate(model, &ppo.policy()?)?;
+            let r = validate(model, &ppo.policy()?, cfg.validation_forests)?;
             Some((r.clone(), score(&r)))
         } else {
             None

@@ -21,6 +21,8 @@ pub struct SimConfig {
     pub sensor: SensorConfig,
     /// Episode and command sampling.
     pub task: TaskConfig,
+    /// The simulated event camera (renderer + band generator) used for datasets and event policies.
+    pub camera: crate::events::camera_rig::EventCameraConfig,
     /// Teacher reward weights.
     pub reward: RewardWeights,
 }
@@ -223,6 +225,7 @@ impl SimConfig {
 
     /// Checks every value against its allowed range; the error names the field (`sim.<table>.<field>`).
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.camera.validate()?;
         let q = &self.quad;
         positive("sim.quad.mass_kg", q.mass_kg)?;
         for v in q.inertia_kg_m2 {

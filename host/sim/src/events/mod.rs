@@ -3,6 +3,7 @@
 //! `evpilot-core`'s accumulator. On continuous inputs both give the same stack.
 
 pub mod band;
+pub mod camera_rig;
 pub mod convert;
 pub mod esim;
 pub mod noise;

@@ -1,0 +1,269 @@
+//! A simulated event camera on one quadrotor: per control step it renders `frames_per_step` frames at
+//! poses interpolated along the step's dynamics substeps, feeds their log intensities to the band
+//! generator (whose per-pixel state persists across steps), and writes the step's event stack in the
+//! `evpilot-core` layout (coordinates divided by `downsample`, `2 × bins` channels). It also gives the
+//! three-band camera distance map from the depth of the step's last frame.
+
+use evpilot_core::event_stack::EventStackSpec;
+use serde::{Deserialize, Serialize};
+
+use super::band::BandGenerator;
+use super::{EventError, pixel_thresholds};
+use crate::dynamics::QuadState;
+use crate::error::ConfigError;
+use crate::forest::Forest;
+use crate::render::camera::Camera;
+use crate::render::distance_bands::{bins_per_band, three_band_distance_map};
+use crate::render::scene::Scene;
+use crate::render::{poses_in_step, render};
+
+/// Floor added to intensities before the logarithm (as ESIM's `log(eps + I)`).
+const LOG_EPS: f32 = 1e-3;
+
+/// Settings of the simulated event camera (`[sim.camera]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EventCameraConfig {
+    /// Sensor width, px (DVXplorer Micro: 640).
+    pub width_px: usize,
+    /// Sensor height, px (480).
+    pub height_px: usize,
+    /// Horizontal field of view, degrees.
+    pub hfov_deg: f64,
+    /// Up-tilt of the optical axis, degrees.
+    pub tilt_up_deg: f64,
+    /// Integer divisor of event coordinates (paper: 3, 640×480 → 213×160).
+    pub downsample: u16,
+    /// Temporal bins per control step (channels = 2 × bins).
+    pub bins: u16,
+    /// Frames rendered per control step (a multiple of `bins`).
+    pub frames_per_step: usize,
+    /// Contrast threshold, log units.
+    pub contrast: f64,
+    /// Per-pixel threshold mismatch σ, log units (0 = none).
+    pub mismatch_sigma: f64,
+    /// Bin width of the three-band distance map, degrees (the teacher's 11.25°).
+    pub band_bin_deg: f64,
+    /// Range cap of the three-band distance map, m.
+    pub band_range_m: f64,
+}
+
+impl Default for EventCameraConfig {
+    fn default() -> Self {
+        Self {
+            width_px: 640,
+            height_px: 480,
+            hfov_deg: 90.0,
+            tilt_up_deg: 0.0,
+            downsample: 3,
+            bins: 2,
+            frames_per_step: 8,
+            contrast: 0.2,
+            mismatch_sigma: 0.0,
+            band_bin_deg: 11.25,
+            band_range_m: 10.0,
+        }
+    }
+}
+
+impl EventCameraConfig {
+    /// The pinhole camera.
+    pub fn camera(&self) -> Camera {
+        Camera::new(self.width_px, self.height_px, self.hfov_deg, self.tilt_up_deg, [0.0; 3])
+    }
+
+    /// The event-stack spec of one control step of `control_dt_s`.
+    pub fn spec(&self, control_dt_s: f64) -> EventStackSpec {
+        EventStackSpec {
+            sensor_width: self.width_px as u16,
+            sensor_height: self.height_px as u16,
+            downsample: self.downsample,
+            bins: self.bins,
+            window_us: (control_dt_s * 1e6).round() as u32,
+        }
+    }
+
+    /// Values of the three-band distance map (3 × bins per band).
+    pub fn band_map_len(&self) -> usize {
+        3 * bins_per_band(&self.camera(), self.band_bin_deg)
+    }
+
+    /// Checks ranges; errors name the field (`sim.camera.<field>`).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let oor = ConfigError::out_of_range;
+        for (field, v) in [("sim.camera.width_px", self.width_px), ("sim.camera.height_px", self.height_px)] {
+            if !(8..=4096).contains(&v) {
+                return Err(oor(field, v as f64, "8 ..= 4096"));
+            }
+        }
+        if !(self.hfov_deg > 1.0 && self.hfov_deg < 179.0) {
+            return Err(oor("sim.camera.hfov_deg", self.hfov_deg, "(1, 179)"));
+        }
+        if self.downsample == 0 || usize::from(self.downsample) > self.width_px.min(self.height_px) {
+            return Err(oor("sim.camera.downsample", f64::from(self.downsample), "1 ..= min(width_px, height_px)"));
+        }
+        if self.bins == 0 {
+            return Err(oor("sim.camera.bins", 0.0, ">= 1"));
+        }
+        if self.frames_per_step == 0 || !self.frames_per_step.is_multiple_of(usize::from(self.bins)) {
+            return Err(oor("sim.camera.frames_per_step", self.frames_per_step as f64, "a positive multiple of bins"));
+        }
+        if !(self.contrast.is_finite() && self.contrast > 0.0) {
+            return Err(oor("sim.camera.contrast", self.contrast, "> 0"));
+        }
+        if !(self.mismatch_sigma.is_finite() && self.mismatch_sigma >= 0.0) {
+            return Err(oor("sim.camera.mismatch_sigma", self.mismatch_sigma, ">= 0"));
+        }
+        if self.band_map_len() == 0 {
+            return Err(oor("sim.camera.band_bin_deg", self.band_bin_deg, "at least one bin inside the field of view"));
+        }
+        if !(self.band_range_m.is_finite() && self.band_range_m > 0.0) {
+            return Err(oor("sim.camera.band_range_m", self.band_range_m, "> 0"));
+        }
+        Ok(())
+    }
+}
+
+/// One event camera flying with one quadrotor (see the module docs).
+#[derive(Clone, Debug)]
+pub struct EventCamera {
+    cfg: EventCameraConfig,
+    camera: Camera,
+    scene: Scene,
+    spec: EventStackSpec,
+    band: BandGenerator,
+    img: Vec<f32>,
+    depth: Vec<f32>,
+    log_frames: Vec<f32>,
+}
+
+impl EventCamera {
+    /// A camera in `forest`, its band references set by a frame rendered at `quad`; `seed` picks the
+    /// pixel threshold mismatch and the scene textures.
+    pub fn new(
+        cfg: &EventCameraConfig,
+        control_dt_s: f64,
+        forest: &Forest,
+        quad: &QuadState<f64>,
+        seed: u64,
+    ) -> Result<Self, EventError> {
+        cfg.validate().map_err(|e| EventError::Input(e.to_string()))?;
+        let camera = cfg.camera();
+        let scene = Scene::new(forest, 4.0, 150.0, seed);
+        let pixels = camera.width * camera.height;
+        let mut img = vec![0.0f32; pixels];
+        let mut depth = vec![0.0f32; pixels];
+        render(&camera, &scene, quad, &mut img, Some(&mut depth));
+        let first: Vec<f32> = img.iter().map(|&i| (LOG_EPS + i).ln()).collect();
+        let spec = cfg.spec(control_dt_s);
+        let contrast = pixel_thresholds(pixels, cfg.contrast, cfg.mismatch_sigma, seed)?;
+        let band = BandGenerator::new(spec, contrast, &first)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            camera,
+            scene,
+            spec,
+            band,
+            img,
+            depth,
+            log_frames: Vec::with_capacity(cfg.frames_per_step * pixels),
+        })
+    }
+
+    /// The event-stack spec of one step.
+    pub fn spec(&self) -> EventStackSpec {
+        self.spec
+    }
+
+    /// Renders the step that started at `before` and went through `substeps`, writing its events into
+    /// `counts` (`spec().len()`, cleared first).
+    pub fn step(
+        &mut self,
+        before: &QuadState<f64>,
+        substeps: &[QuadState<f64>],
+        counts: &mut [u16],
+    ) -> Result<(), EventError> {
+        let poses = poses_in_step(before, substeps, self.cfg.frames_per_step);
+        self.log_frames.clear();
+        let last = poses.len() - 1;
+        for (k, pose) in poses.iter().enumerate() {
+            let depth = (k == last).then_some(self.depth.as_mut_slice());
+            render(&self.camera, &self.scene, pose, &mut self.img, depth);
+            self.log_frames.extend(self.img.iter().map(|&i| (LOG_EPS + i).ln()));
+        }
+        self.band.window(&self.log_frames, counts)
+    }
+
+    /// The three-band camera distance map of the latest frame into `out` (`band_map_len()` values).
+    pub fn band_map(&self, out: &mut [f32]) -> Result<(), EventError> {
+        let range = self.cfg.band_range_m as f32;
+        three_band_distance_map(&self.camera, &self.depth, self.cfg.band_bin_deg, range, out)
+            .map_err(|e| EventError::Input(e.to_string()))
+    }
+
+    /// The latest rendered intensity frame (`width × height`, in [0, 1]).
+    pub fn frame(&self) -> &[f32] {
+        &self.img
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SimConfig;
+    use crate::env::{Env, EnvModel, Scenario};
+    use crate::forest::Tree;
+
+    fn small() -> EventCameraConfig {
+        EventCameraConfig { width_px: 96, height_px: 72, frames_per_step: 4, ..Default::default() }
+    }
+
+    #[test]
+    fn a_turning_camera_sees_events_and_a_still_one_none() {
+        let model = EnvModel::new(SimConfig::default()).unwrap();
+        let [x, y, _] = model.start_position();
+        let trees = vec![Tree { x_m: x + 6.0, y_m: y + 0.5, radius_m: 0.4 }];
+        let forest = Forest::from_trees(&model.cfg.world, trees);
+        let scenario = Scenario {
+            forest: forest.clone(),
+            start_pos_world_m: model.start_position(),
+            command_world_mps: [5.0, 0.0, 0.0],
+        };
+        let mut env = Env::new(model.clone(), scenario);
+        let cfg = small();
+        let mut cam = EventCamera::new(&cfg, model.quad.control_dt_s, &forest, env.quad(), 3).unwrap();
+        let mut counts = vec![0u16; cam.spec().len()];
+        let mut band_map = vec![0.0f32; cfg.band_map_len()];
+        let mut substeps = Vec::new();
+        // Hovering: the image does not change, so no events.
+        let before = *env.quad();
+        env.step_recording(model.hover_action(), &mut substeps).unwrap();
+        cam.step(&before, &substeps, &mut counts).unwrap();
+        cam.band_map(&mut band_map).unwrap();
+        let hover_events: u64 = counts.iter().map(|&c| u64::from(c)).sum();
+        // The tree 6 m ahead shows in the middle band's central bins.
+        let n = cfg.band_map_len() / 3;
+        let mid = &band_map[n..2 * n];
+        assert!(mid.iter().any(|&d| (5.0..6.5).contains(&d)), "{mid:?}");
+        // Yawing: the tree edges sweep across the image.
+        let mut yaw = model.hover_action();
+        yaw[3] = 0.8;
+        let mut moving_events = 0u64;
+        for _ in 0..3 {
+            let before = *env.quad();
+            substeps.clear();
+            env.step_recording(yaw, &mut substeps).unwrap();
+            cam.step(&before, &substeps, &mut counts).unwrap();
+            moving_events += counts.iter().map(|&c| u64::from(c)).sum::<u64>();
+        }
+        assert!(hover_events < 20, "{hover_events} events while hovering");
+        assert!(moving_events > 200, "{moving_events} events while yawing");
+        assert_eq!(cam.spec().width(), 32);
+    }
+
+    #[test]
+    fn bad_settings_name_the_field() {
+        let cfg = EventCameraConfig { frames_per_step: 3, bins: 2, ..small() };
+        assert!(cfg.validate().unwrap_err().to_string().contains("sim.camera.frames_per_step"));
+    }
+}
