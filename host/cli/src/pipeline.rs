@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::DatasetConfig;
+use evpilot_learn::student::StudentConfig;
 use evpilot_learn::teacher_train::TeacherConfig;
 use evpilot_sim::{EnvModel, Scenario, SimConfig, testset};
 use serde::{Deserialize, Serialize};
@@ -27,6 +28,9 @@ pub struct PipelineConfig {
     /// Offline event dataset section.
     #[serde(default)]
     pub dataset: DatasetConfig,
+    /// Student network sizes.
+    #[serde(default)]
+    pub student: StudentConfig,
 }
 
 impl PipelineConfig {
@@ -40,6 +44,7 @@ impl PipelineConfig {
         cfg.sim.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.teacher.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.dataset.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.student.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 

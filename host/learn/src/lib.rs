@@ -15,6 +15,7 @@ pub mod mlp;
 pub mod normalize;
 pub mod ppo;
 pub mod sgdr;
+pub mod student;
 pub mod task;
 pub mod teacher;
 pub mod teacher_train;

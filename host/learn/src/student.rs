@@ -1,0 +1,508 @@
+//! The student networks of the paper's appendix, as tch modules with their shapes in the docs:
+//!
+//! - **event encoder F_S** ([`EventEncoder`]): an EfficientNet-style stem and MBConv stages (expansion
+//!   1×1 conv, depthwise k×k conv, optional squeeze-excite, projection 1×1 conv; BatchNorm after every
+//!   conv so export can fold it), ConvGRU layers after the configured stages (paper: 3 and 4), global
+//!   average pooling and a 2-layer projection MLP: `[B, 2·bins, H, W] → h_S [B, feature_dim]`;
+//! - **approximate student F̂_S** ([`approximate_student`]): a 3-layer MLP on the teacher observation,
+//!   `[B, obs_dim] → ĥ_S [B, feature_dim]`;
+//! - **shared action decoder A** ([`ActionDecoder`]): vector layers for the command, the previous action
+//!   and (by ablation level) the state, a fusion layer over `[h, vectors]`, a 2-layer head and tanh:
+//!   `(h [B, feature_dim], obs [B, obs_dim]) → a [B, 4]`;
+//! - **auxiliary decoders D and D_o** ([`aux_decoder`]): 4-layer MLPs from h to the three-band camera
+//!   map and to the gravity-aligned distance map.
+//!
+//! [`StudentConfig`] describes all of them; the trainer builds from it and the exporter walks it.
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, ModuleT};
+use tch::{Kind, Tensor};
+
+use crate::mlp::{Mlp, MlpSpec, OutputActivation};
+
+/// EfficientNet-B0's MBConv stages: (expansion, kernel, stride, output channels, repeats).
+pub const B0_STAGES: [(usize, usize, usize, usize, usize); 7] = [
+    (1, 3, 1, 16, 1),
+    (6, 3, 2, 24, 2),
+    (6, 5, 2, 40, 2),
+    (6, 3, 2, 80, 3),
+    (6, 5, 1, 112, 3),
+    (6, 5, 2, 192, 4),
+    (6, 3, 1, 320, 1),
+];
+/// Output channels of B0's stem (3×3, stride 2).
+pub const B0_STEM: usize = 32;
+
+/// Which state values the action decoder sees besides command and previous action (the paper's
+/// ablation levels).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StateInputs {
+    /// No state vector.
+    None,
+    /// Height and attitude only.
+    NoVelocities,
+    /// Height, attitude and angular velocity.
+    NoLinearVelocity,
+    /// Height, attitude and linear velocity.
+    NoAngularVelocity,
+    /// Height, attitude, linear and angular velocity.
+    Full,
+}
+
+impl StateInputs {
+    /// Indices into the teacher observation (`evpilot_sim::observation`).
+    pub fn obs_indices(self) -> Vec<usize> {
+        use evpilot_sim::observation::{HEIGHT, OMEGA_BODY, ROTATION, VEL_WORLD};
+        let attitude = std::iter::once(HEIGHT).chain(ROTATION..ROTATION + 9);
+        let (vel, omega) = (VEL_WORLD..VEL_WORLD + 3, OMEGA_BODY..OMEGA_BODY + 3);
+        match self {
+            Self::None => Vec::new(),
+            Self::NoVelocities => attitude.collect(),
+            Self::NoLinearVelocity => attitude.chain(omega).collect(),
+            Self::NoAngularVelocity => attitude.chain(vel).collect(),
+            Self::Full => attitude.chain(vel).chain(omega).collect(),
+        }
+    }
+}
+
+/// Sizes of every student network (the `[student]` section).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StudentConfig {
+    /// Width multiplier of the EfficientNet channels (B0: 1.0); rounded to multiples of 8.
+    pub width_mult: f64,
+    /// Depth multiplier of the stage repeats (B0: 1.0); rounded up.
+    pub depth_mult: f64,
+    /// How many of B0's 7 stages to use.
+    pub stages: usize,
+    /// Squeeze-and-excitation in the MBConv blocks.
+    pub squeeze_excite: bool,
+    /// 1-based stages after which a ConvGRU runs (paper: 3 and 4).
+    pub conv_gru_after: Vec<usize>,
+    /// Width of h_S and ĥ_S.
+    pub feature_dim: usize,
+    /// Hidden width of the 2-layer projection MLP.
+    pub projection_hidden: usize,
+    /// Hidden widths of the approximate student (2 hidden = 3 layers).
+    pub approx_hidden: Vec<usize>,
+    /// Width of each vector layer of the action decoder.
+    pub vector_width: usize,
+    /// Width of the fusion layer.
+    pub fusion_width: usize,
+    /// Hidden width of the 2-layer head.
+    pub head_hidden: usize,
+    /// State inputs of the action decoder.
+    pub state: StateInputs,
+    /// Hidden widths of the auxiliary decoders (3 hidden = 4 layers).
+    pub aux_hidden: Vec<usize>,
+}
+
+impl Default for StudentConfig {
+    /// The paper's sizes: EfficientNet-B0 with ConvGRUs after stages 3 and 4.
+    fn default() -> Self {
+        Self {
+            width_mult: 1.0,
+            depth_mult: 1.0,
+            stages: 7,
+            squeeze_excite: true,
+            conv_gru_after: vec![3, 4],
+            feature_dim: 256,
+            projection_hidden: 512,
+            approx_hidden: vec![256, 256],
+            vector_width: 64,
+            fusion_width: 256,
+            head_hidden: 128,
+            state: StateInputs::Full,
+            aux_hidden: vec![256, 256, 256],
+        }
+    }
+}
+
+/// One MBConv stage after scaling: (expansion, kernel, stride, output channels, repeats).
+pub type StageSpec = (usize, usize, usize, usize, usize);
+
+impl StudentConfig {
+    /// Channels `c` scaled by the width multiplier, rounded to a multiple of 8 (at least 8), as
+    /// EfficientNet's `round_filters`.
+    pub fn channels(&self, c: usize) -> usize {
+        let scaled = c as f64 * self.width_mult;
+        let rounded = ((scaled + 4.0) / 8.0).floor() * 8.0;
+        let rounded = if rounded < 0.9 * scaled { rounded + 8.0 } else { rounded };
+        (rounded as usize).max(8)
+    }
+
+    /// The scaled stages in use.
+    pub fn stage_specs(&self) -> Vec<StageSpec> {
+        B0_STAGES
+            .iter()
+            .take(self.stages)
+            .map(|&(e, k, s, c, r)| (e, k, s, self.channels(c), (r as f64 * self.depth_mult).ceil().max(1.0) as usize))
+            .collect()
+    }
+
+    /// Checks ranges; errors name the field.
+    pub fn validate(&self) -> Result<(), crate::LearnError> {
+        let bad = |field, value: String, allowed| Err(crate::LearnError::Hyper { field, value, allowed });
+        if !(self.width_mult > 0.0 && self.width_mult <= 4.0) {
+            return bad("student.width_mult", self.width_mult.to_string(), "(0, 4]");
+        }
+        if !(self.depth_mult > 0.0 && self.depth_mult <= 4.0) {
+            return bad("student.depth_mult", self.depth_mult.to_string(), "(0, 4]");
+        }
+        if !(1..=7).contains(&self.stages) {
+            return bad("student.stages", self.stages.to_string(), "1 ..= 7");
+        }
+        if self.conv_gru_after.iter().any(|&s| s == 0 || s > self.stages) {
+            return bad("student.conv_gru_after", format!("{:?}", self.conv_gru_after), "stages in 1 ..= stages");
+        }
+        let widths = [self.feature_dim, self.projection_hidden, self.vector_width, self.fusion_width, self.head_hidden];
+        if widths.contains(&0) || self.approx_hidden.contains(&0) || self.aux_hidden.contains(&0) {
+            return bad("student widths", format!("{widths:?}"), "every width ≥ 1");
+        }
+        Ok(())
+    }
+}
+
+/// Conv (no bias) + BatchNorm.
+#[derive(Debug)]
+struct ConvBn {
+    conv: nn::Conv2D,
+    bn: nn::BatchNorm,
+}
+
+impl ConvBn {
+    fn new(p: &nn::Path, c_in: usize, c_out: usize, k: usize, stride: usize, groups: usize) -> Self {
+        let cfg = nn::ConvConfig {
+            stride: stride as i64,
+            padding: (k / 2) as i64,
+            groups: groups as i64,
+            bias: false,
+            ..Default::default()
+        };
+        Self {
+            conv: nn::conv2d(p / "conv", c_in as i64, c_out as i64, k as i64, cfg),
+            bn: nn::batch_norm2d(p / "bn", c_out as i64, Default::default()),
+        }
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        self.bn.forward_t(&x.apply(&self.conv), train)
+    }
+}
+
+/// MBConv: expand 1×1 → depthwise k×k (stride) → squeeze-excite → project 1×1; residual when the shape
+/// is kept. SiLU activations.
+#[derive(Debug)]
+struct MbConv {
+    expand: Option<ConvBn>,
+    depthwise: ConvBn,
+    se: Option<(nn::Conv2D, nn::Conv2D)>,
+    project: ConvBn,
+    residual: bool,
+}
+
+impl MbConv {
+    fn new(p: &nn::Path, c_in: usize, c_out: usize, expansion: usize, k: usize, stride: usize, se: bool) -> Self {
+        let mid = c_in * expansion;
+        let expand = (expansion != 1).then(|| ConvBn::new(&(p / "expand"), c_in, mid, 1, 1, 1));
+        let depthwise = ConvBn::new(&(p / "depthwise"), mid, mid, k, stride, mid);
+        let se = se.then(|| {
+            let squeezed = (c_in / 4).max(1) as i64;
+            let c = nn::ConvConfig::default();
+            (
+                nn::conv2d(p / "se_reduce", mid as i64, squeezed, 1, c),
+                nn::conv2d(p / "se_expand", squeezed, mid as i64, 1, c),
+            )
+        });
+        let project = ConvBn::new(&(p / "project"), mid, c_out, 1, 1, 1);
+        Self { expand, depthwise, se, project, residual: stride == 1 && c_in == c_out }
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let mut h = match &self.expand {
+            Some(e) => e.forward_t(x, train).silu(),
+            None => x.shallow_clone(),
+        };
+        h = self.depthwise.forward_t(&h, train).silu();
+        if let Some((reduce, expand)) = &self.se {
+            let s = h.adaptive_avg_pool2d([1, 1]).apply(reduce).silu().apply(expand).sigmoid();
+            h *= s;
+        }
+        let out = self.project.forward_t(&h, train);
+        if self.residual { out + x } else { out }
+    }
+}
+
+/// Convolutional GRU (Ballas et al.): gates `z, r = σ(W * [x, h])`, candidate `h̃ = tanh(U * [x, r ⊙ h])`,
+/// `h' = (1 − z) ⊙ h + z ⊙ h̃`, 3×3 convolutions; the hidden state has the input's shape.
+#[derive(Debug)]
+struct ConvGru {
+    gates: nn::Conv2D,
+    candidate: nn::Conv2D,
+}
+
+impl ConvGru {
+    fn new(p: &nn::Path, channels: usize) -> Self {
+        let c = channels as i64;
+        let cfg = nn::ConvConfig { padding: 1, ..Default::default() };
+        Self {
+            gates: nn::conv2d(p / "gates", 2 * c, 2 * c, 3, cfg),
+            candidate: nn::conv2d(p / "candidate", 2 * c, c, 3, cfg),
+        }
+    }
+
+    fn step(&self, x: &Tensor, h: Option<&Tensor>) -> Tensor {
+        let h = h.map_or_else(|| x.zeros_like(), Tensor::shallow_clone);
+        let g = Tensor::cat(&[x, &h], 1).apply(&self.gates).sigmoid();
+        let zr = g.chunk(2, 1);
+        let (z, r) = (&zr[0], &zr[1]);
+        let cand = Tensor::cat(&[x, &(r * &h)], 1).apply(&self.candidate).tanh();
+        (1.0 - z) * &h + z * cand
+    }
+}
+
+/// Recurrent state of an [`EventEncoder`]: one hidden tensor per ConvGRU (`None` before the first step).
+#[derive(Debug, Default)]
+pub struct EncoderState {
+    /// Hidden states in ConvGRU order.
+    pub hidden: Vec<Option<Tensor>>,
+}
+
+impl EncoderState {
+    /// Cuts the gradient history (truncated BPTT) while keeping the values.
+    pub fn detach(&mut self) {
+        for h in self.hidden.iter_mut().flatten() {
+            *h = h.detach();
+        }
+    }
+}
+
+/// The event encoder F_S: `[B, in_channels, H, W] → [B, feature_dim]` (see the module docs).
+#[derive(Debug)]
+pub struct EventEncoder {
+    stem: ConvBn,
+    /// Blocks with the 1-based stage they belong to.
+    blocks: Vec<(usize, MbConv)>,
+    /// ConvGRUs with the stage they follow.
+    grus: Vec<(usize, ConvGru)>,
+    proj1: nn::Linear,
+    proj2: nn::Linear,
+}
+
+impl EventEncoder {
+    /// Builds F_S under `p` for event stacks of `in_channels` channels.
+    pub fn new(p: &nn::Path, cfg: &StudentConfig, in_channels: usize) -> Self {
+        let stem_c = cfg.channels(B0_STEM);
+        let stem = ConvBn::new(&(p / "stem"), in_channels, stem_c, 3, 2, 1);
+        let (mut blocks, mut grus, mut c_in) = (Vec::new(), Vec::new(), stem_c);
+        for (s, (e, k, stride, c_out, repeats)) in cfg.stage_specs().into_iter().enumerate() {
+            let stage = s + 1;
+            for r in 0..repeats {
+                let st = if r == 0 { stride } else { 1 };
+                let block = MbConv::new(&(p / format!("s{stage}b{r}")), c_in, c_out, e, k, st, cfg.squeeze_excite);
+                blocks.push((stage, block));
+                c_in = c_out;
+            }
+            if cfg.conv_gru_after.contains(&stage) {
+                grus.push((stage, ConvGru::new(&(p / format!("gru{stage}")), c_out)));
+            }
+        }
+        let proj1 = nn::linear(p / "proj1", c_in as i64, cfg.projection_hidden as i64, Default::default());
+        let proj2 = nn::linear(p / "proj2", cfg.projection_hidden as i64, cfg.feature_dim as i64, Default::default());
+        Self { stem, blocks, grus, proj1, proj2 }
+    }
+
+    /// A fresh recurrent state.
+    pub fn initial_state(&self) -> EncoderState {
+        EncoderState { hidden: self.grus.iter().map(|_| None).collect() }
+    }
+
+    /// One time step: event stacks `x` (`[B, C, H, W]`, float) → h_S `[B, feature_dim]`, advancing
+    /// `state`.
+    pub fn forward_t(&self, x: &Tensor, state: &mut EncoderState, train: bool) -> Tensor {
+        let mut h = self.stem.forward_t(x, train).silu();
+        let mut gru = 0;
+        for (k, (stage, block)) in self.blocks.iter().enumerate() {
+            h = block.forward_t(&h, train);
+            let stage_ends = self.blocks.get(k + 1).is_none_or(|(next, _)| next != stage);
+            if stage_ends && let Some((_, g)) = self.grus.iter().find(|(s, _)| s == stage) {
+                let new = g.step(&h, state.hidden[gru].as_ref());
+                state.hidden[gru] = Some(new.shallow_clone());
+                gru += 1;
+                h = new;
+            }
+        }
+        let pooled = h.mean_dim([2i64, 3].as_slice(), false, Kind::Float);
+        pooled.apply(&self.proj1).relu().apply(&self.proj2)
+    }
+}
+
+/// F̂_S: the approximate student MLP spec (`obs_dim → approx_hidden → feature_dim`).
+pub fn approximate_student(cfg: &StudentConfig, obs_dim: usize) -> MlpSpec {
+    MlpSpec {
+        input: obs_dim,
+        hidden: cfg.approx_hidden.clone(),
+        output: cfg.feature_dim,
+        activation: OutputActivation::Identity,
+    }
+}
+
+/// An auxiliary decoder spec (`feature_dim → aux_hidden → out`, 4 layers with the defaults).
+pub fn aux_decoder(cfg: &StudentConfig, out: usize) -> MlpSpec {
+    MlpSpec {
+        input: cfg.feature_dim,
+        hidden: cfg.aux_hidden.clone(),
+        output: out,
+        activation: OutputActivation::Identity,
+    }
+}
+
+/// The shared action decoder A: `(h [B, feature_dim], obs [B, obs_dim]) → [B, 4]` in [-1, 1].
+#[derive(Debug)]
+pub struct ActionDecoder {
+    command: nn::Linear,
+    prev_action: nn::Linear,
+    state: Option<(nn::Linear, Tensor)>,
+    fusion: nn::Linear,
+    head1: nn::Linear,
+    head2: nn::Linear,
+}
+
+impl ActionDecoder {
+    /// Builds A under `p`.
+    pub fn new(p: &nn::Path, cfg: &StudentConfig) -> Self {
+        let v = cfg.vector_width as i64;
+        let lin = |name: &str, i: i64, o: i64| nn::linear(p / name, i, o, Default::default());
+        let idx = cfg.state.obs_indices();
+        let state = (!idx.is_empty()).then(|| {
+            let t = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
+            (lin("state", idx.len() as i64, v), t)
+        });
+        let n_vec = 2 + i64::from(state.is_some());
+        Self {
+            command: lin("command", 3, v),
+            prev_action: lin("prev_action", 4, v),
+            state,
+            fusion: lin("fusion", cfg.feature_dim as i64 + n_vec * v, cfg.fusion_width as i64),
+            head1: lin("head1", cfg.fusion_width as i64, cfg.head_hidden as i64),
+            head2: lin("head2", cfg.head_hidden as i64, 4),
+        }
+    }
+
+    /// The action for features `h` and teacher observations `obs` (command, previous action and state
+    /// are read from `obs` at their `evpilot_sim::observation` offsets).
+    pub fn forward(&self, h: &Tensor, obs: &Tensor) -> Tensor {
+        use evpilot_sim::observation::{CMD_BODY, PREV_ACTION};
+        let cmd = obs.narrow(1, CMD_BODY as i64, 3).apply(&self.command).relu();
+        let prev = obs.narrow(1, PREV_ACTION as i64, 4).apply(&self.prev_action).relu();
+        let mut parts = vec![h.shallow_clone(), cmd, prev];
+        if let Some((lin, idx)) = &self.state {
+            parts.push(obs.index_select(1, &idx.to_device(obs.device())).apply(lin).relu());
+        }
+        Tensor::cat(&parts, 1).apply(&self.fusion).relu().apply(&self.head1).relu().apply(&self.head2).tanh()
+    }
+}
+
+/// All student networks in one var store.
+#[derive(Debug)]
+pub struct StudentNets {
+    /// Variables (`encoder.*`, `approx.*`, `decoder.*`, `aux_band.*`, `aux_sim.*`).
+    pub vs: nn::VarStore,
+    /// F_S.
+    pub encoder: EventEncoder,
+    /// F̂_S.
+    pub approx: Mlp,
+    /// A.
+    pub decoder: ActionDecoder,
+    /// D (three-band camera maps).
+    pub aux_band: Mlp,
+    /// D_o (gravity-aligned sim maps).
+    pub aux_sim: Mlp,
+}
+
+impl StudentNets {
+    /// Builds every network for `in_channels`-channel stacks, `obs_dim` observations, `band_len`
+    /// three-band values and `sim_bins` distance-map bins.
+    pub fn new(
+        cfg: &StudentConfig,
+        in_channels: usize,
+        obs_dim: usize,
+        band_len: usize,
+        sim_bins: usize,
+        device: tch::Device,
+    ) -> Self {
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let encoder = EventEncoder::new(&(&root / "encoder"), cfg, in_channels);
+        let approx = Mlp::new(&(&root / "approx"), &approximate_student(cfg, obs_dim), 1.0);
+        let decoder = ActionDecoder::new(&(&root / "decoder"), cfg);
+        let aux_band = Mlp::new(&(&root / "aux_band"), &aux_decoder(cfg, band_len), 1.0);
+        let aux_sim = Mlp::new(&(&root / "aux_sim"), &aux_decoder(cfg, sim_bins), 1.0);
+        Self { vs, encoder, approx, decoder, aux_band, aux_sim }
+    }
+
+    /// Number of trainable values.
+    pub fn parameters(&self) -> i64 {
+        self.vs.trainable_variables().iter().map(Tensor::numel).sum::<usize>() as i64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+    use tch::nn::Module;
+
+    /// Output shapes of (F_S, A, F̂_S, D, D_o) for a batch of 2, and the parameter count.
+    fn shapes(cfg: &StudentConfig, h: i64, w: i64) -> (Vec<Vec<i64>>, i64) {
+        let nets = crate::with_torch_seed(1, || StudentNets::new(cfg, 4, 33, 24, 10, Device::Cpu));
+        let x = Tensor::zeros([2, 4, h, w], (Kind::Float, Device::Cpu));
+        let obs = Tensor::zeros([2, 33], (Kind::Float, Device::Cpu));
+        let mut state = nets.encoder.initial_state();
+        let h1 = tch::no_grad(|| nets.encoder.forward_t(&x, &mut state, false));
+        let h2 = tch::no_grad(|| nets.encoder.forward_t(&x, &mut state, false));
+        assert!(state.hidden.iter().all(Option::is_some), "every ConvGRU carries state");
+        let a = tch::no_grad(|| nets.decoder.forward(&h2, &obs));
+        let approx = tch::no_grad(|| nets.approx.forward(&obs));
+        let band = tch::no_grad(|| nets.aux_band.forward(&h1));
+        let sim = tch::no_grad(|| nets.aux_sim.forward(&h1));
+        (vec![h2.size(), a.size(), approx.size(), band.size(), sim.size()], nets.parameters())
+    }
+
+    #[test]
+    fn paper_preset_is_efficientnet_b0_sized_with_two_conv_grus() {
+        let cfg = StudentConfig::default();
+        let specs = cfg.stage_specs();
+        assert_eq!(specs.iter().map(|s| s.4).sum::<usize>(), 16, "B0 has 16 MBConv blocks");
+        assert_eq!(specs.last().map(|s| s.3), Some(320));
+        let (out, params) = shapes(&cfg, 160, 213);
+        assert_eq!(out, [vec![2, 256], vec![2, 4], vec![2, 256], vec![2, 24], vec![2, 10]]);
+        // B0 without its classifier and 1280-channel head has ≈ 3.6 M parameters; the ConvGRUs after
+        // stages 3 and 4 add 9·(80·80 + 80·40) + 9·(160·160 + 160·80) ≈ 0.43 M, the projection 0.3 M,
+        // the approximate student, decoder and auxiliary decoders ≈ 0.65 M.
+        assert!((4_000_000..6_500_000).contains(&params), "{params} parameters");
+    }
+
+    #[test]
+    fn quick_preset_is_the_same_family_scaled_down() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/quick.toml");
+        let table: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
+        let cfg: StudentConfig = table["student"].clone().try_into().unwrap();
+        cfg.validate().unwrap();
+        let (out, params) = shapes(&cfg, 48, 64);
+        assert_eq!(out, [vec![2, 64], vec![2, 4], vec![2, 64], vec![2, 24], vec![2, 10]]);
+        let (_, paper) = shapes(&StudentConfig::default(), 48, 64);
+        assert!(params * 10 < paper, "quick {params} vs paper {paper} parameters");
+        assert_eq!(cfg.stage_specs().iter().map(|s| s.3).collect::<Vec<_>>(), [8, 8, 16, 24, 32]);
+    }
+
+    #[test]
+    fn state_inputs_select_the_ablation_observations() {
+        assert_eq!(StateInputs::None.obs_indices(), Vec::<usize>::new());
+        assert_eq!(StateInputs::NoVelocities.obs_indices().len(), 10);
+        assert_eq!(StateInputs::NoLinearVelocity.obs_indices().len(), 13);
+        assert_eq!(StateInputs::Full.obs_indices().len(), 16);
+        assert!(!StateInputs::NoAngularVelocity.obs_indices().contains(&evpilot_sim::observation::OMEGA_BODY));
+    }
+}
