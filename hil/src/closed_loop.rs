@@ -5,9 +5,8 @@
 use evpilot_core::CtbrCommand;
 use evpilot_core::msp::{self, Version};
 use evpilot_core::rc::{ActualRates, RcMapper, ThrottleMap};
-use evpilot_sim::controller::HoverAndGo;
 use evpilot_sim::trajectory::Sample;
-use evpilot_sim::{Env, EnvModel, EpisodeStats, Scenario, SimError};
+use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario, SimError};
 
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::link::{Link, LinkFaults};
@@ -53,19 +52,25 @@ pub struct ClosedLoopRun {
     pub frames_bad: u32,
 }
 
-/// Flies `scenario` with the scripted controller through MSP, the link and the simulated FC.
-pub fn fly_msp(model: &EnvModel, scenario: Scenario, faults: LinkFaults, seed: u64) -> Result<ClosedLoopRun, SimError> {
+/// Flies `scenario` with `policy` through MSP, the link and the simulated FC.
+pub fn fly_msp(
+    model: &EnvModel,
+    scenario: Scenario,
+    faults: LinkFaults,
+    seed: u64,
+    policy: &mut dyn Policy,
+) -> Result<ClosedLoopRun, SimError> {
     let (fc_cfg, mapper) = default_fc(model);
     let mut fc = SimulatedFc::new(fc_cfg);
     let mut link = Link::new(faults, seed);
     let mut env = Env::new(model.clone(), scenario);
-    let ctl = HoverAndGo::default();
+    policy.reset();
     let dt_ms = (model.quad.control_dt_s * 1000.0).round() as u32;
     let (mut samples, mut fc_modes) = (Vec::new(), Vec::new());
     let (mut frame, mut arrived) = ([0u8; 64], Vec::new());
     for k in 0u32.. {
         let now_ms = k * dt_ms;
-        let action = ctl.command_action(&env);
+        let action = policy.act(&env);
         let cmd = model.quad.scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
         let n = msp::encode_set_raw_rc(Version::V1, &mapper.of_command(&cmd), &mut frame).unwrap_or(0);
         arrived.clear();
@@ -97,6 +102,7 @@ pub fn fly_msp(model: &EnvModel, scenario: Scenario, faults: LinkFaults, seed: u
 #[cfg(test)]
 mod tests {
     use super::*;
+    use evpilot_sim::controller::HoverAndGo;
     use evpilot_sim::{DoneReason, SimConfig, testset};
 
     fn model() -> EnvModel {
@@ -110,7 +116,7 @@ mod tests {
         let mut direct = Env::new(m.clone(), testset::scenario(&m, &t));
         let ctl = HoverAndGo::default();
         direct.fly(&mut ctl.clone()).unwrap();
-        let run = fly_msp(&m, testset::scenario(&m, &t), LinkFaults::default(), 1).unwrap();
+        let run = fly_msp(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, &mut ctl.clone()).unwrap();
         assert_eq!(direct.state().stats.done, Some(DoneReason::Success));
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
         // Microsecond quantisation of the sticks changes the flight only slightly.
@@ -125,9 +131,14 @@ mod tests {
         let m = model();
         let t = testset::test_forests()[0];
         let cut_ms = 3000;
-        let run =
-            fly_msp(&m, testset::scenario(&m, &t), LinkFaults { cut_at_ms: Some(cut_ms), ..LinkFaults::default() }, 2)
-                .unwrap();
+        let run = fly_msp(
+            &m,
+            testset::scenario(&m, &t),
+            LinkFaults { cut_at_ms: Some(cut_ms), ..LinkFaults::default() },
+            2,
+            &mut HoverAndGo::default(),
+        )
+        .unwrap();
         let dt = 20;
         let stage1 = run.fc_modes.iter().position(|&m| m == FcMode::FailsafeStage1).unwrap() as u32 * dt;
         let stage2 = run.fc_modes.iter().position(|&m| m == FcMode::FailsafeStage2).unwrap() as u32 * dt;
@@ -150,7 +161,7 @@ mod tests {
         let t = testset::test_forests()[2];
         // 0.2 % of bytes lost and 0.2 % corrupted: about 9 % of frames lost, never 8 in a row.
         let faults = LinkFaults { drop_prob: 0.002, corrupt_prob: 0.002, cut_at_ms: None };
-        let run = fly_msp(&m, testset::scenario(&m, &t), faults, 3).unwrap();
+        let run = fly_msp(&m, testset::scenario(&m, &t), faults, 3, &mut HoverAndGo::default()).unwrap();
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
         assert!(run.frames_bad > 0, "the decoder saw corrupted frames");
         assert!(run.frames_ok < run.stats.steps, "some frames were lost");

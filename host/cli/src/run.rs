@@ -118,7 +118,7 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
         }
         Reference::MspLoop => {
             let fly = |case: &EvalCase, scenario: Scenario| {
-                let run = fly_msp(&model, scenario, LinkFaults::default(), case.seed)?;
+                let run = fly_msp(&model, scenario, LinkFaults::default(), case.seed, &mut HoverAndGo::default())?;
                 Ok::<_, LearnError>((run.samples, run.stats))
             };
             eval::evaluate_with(&model, r.label(), &cases, &fly, Some(&stage.dir), &|| bar.inc(1))?

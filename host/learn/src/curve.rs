@@ -1,5 +1,6 @@
-//! The training log (one CSV row per update) and its training-curve plot (SVG): mean episode return,
-//! and training / validation-forest success rates, against environment steps.
+//! The training log (one CSV row per update) and its training-curve plot (SVG, and a PNG rasterised
+//! from it): mean episode return, and training / validation-forest success rates, against environment
+//! steps.
 
 use std::io::Write as _;
 use std::path::Path;
@@ -109,11 +110,29 @@ fn read(path: &Path) -> Result<Series, LearnError> {
     Ok(s)
 }
 
-/// Draws the training curve of `log_csv` into `out_svg`.
+/// Draws the training curve of `log_csv` into `out_svg` and, rasterised, into the same name with
+/// `.png`.
 pub fn plot(log_csv: &Path, out_svg: &Path, title: &str) -> Result<(), LearnError> {
     let s = read(log_csv)?;
-    draw(&s, out_svg, title)
-        .map_err(|e| LearnError::Io { path: out_svg.to_path_buf(), source: std::io::Error::other(e.to_string()) })
+    let fail = |path: &Path, e: String| LearnError::Io { path: path.to_path_buf(), source: std::io::Error::other(e) };
+    draw(&s, out_svg, title).map_err(|e| fail(out_svg, e.to_string()))?;
+    let png = out_svg.with_extension("png");
+    svg_to_png(out_svg, &png).map_err(|e| fail(&png, e))
+}
+
+/// Rasterises an SVG file to PNG with resvg (text in the system's sans-serif font).
+fn svg_to_png(svg: &Path, png: &Path) -> Result<(), String> {
+    use resvg::{tiny_skia, usvg};
+    let data = std::fs::read(svg).map_err(|e| e.to_string())?;
+    let mut opt = usvg::Options::default();
+    opt.fontdb_mut().load_system_fonts();
+    let tree = usvg::Tree::from_data(&data, &opt).map_err(|e| e.to_string())?;
+    let size = tree.size().to_int_size();
+    let mut pixmap = tiny_skia::Pixmap::new(size.width(), size.height()).ok_or("empty image")?;
+    pixmap.fill(tiny_skia::Color::WHITE);
+    resvg::render(&tree, tiny_skia::Transform::default(), &mut pixmap.as_mut());
+    let bytes = pixmap.encode_png().map_err(|e| e.to_string())?;
+    std::fs::write(png, bytes).map_err(|e| e.to_string())
 }
 
 fn draw(s: &Series, out: &Path, title: &str) -> Result<(), Box<dyn std::error::Error>> {
@@ -191,6 +210,8 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 5);
         plot(&log, &dir.join("curve.svg"), "test").unwrap();
         assert!(std::fs::read_to_string(dir.join("curve.svg")).unwrap().contains("<svg"));
+        let png = std::fs::read(dir.join("curve.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

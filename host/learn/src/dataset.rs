@@ -535,6 +535,38 @@ mod tests {
     }
 
     #[test]
+    fn numpy_reads_the_shards() {
+        let (model, teacher, cfg) = tiny();
+        let dir = tmp("numpy");
+        generate(&model, &teacher, &cfg, 9, "h", &dir, &|_| ()).unwrap();
+        let ds = Dataset::open(&dir).unwrap();
+        let shard = ds.shard(0).unwrap();
+        let path = dir.join(&ds.manifest.shards[0].file).display().to_string();
+        let lines = evpilot_tests::python_peer("dataset_numpy.py", &[path], "");
+        let n = shard.len();
+        let sum = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>();
+        let want = [
+            ("action", "<f4", format!("{n},4"), sum(&shard.action)),
+            ("applied_action", "<f4", format!("{n},4"), sum(&shard.applied_action)),
+            ("band_map", "<f4", format!("{n},24"), sum(&shard.band_map)),
+            ("distance_map", "<f4", format!("{n},10"), sum(&shard.distance_map)),
+            ("episode", "<u4", format!("{n}"), shard.episode.iter().map(|&e| f64::from(e)).sum()),
+            ("events", "<u2", format!("{n},12,16,2"), shard.events.iter().map(|&e| f64::from(e)).sum()),
+            ("obs", "<f4", format!("{n},33"), sum(&shard.obs)),
+            ("step", "<u4", format!("{n}"), shard.step.iter().map(|&e| f64::from(e)).sum()),
+        ];
+        assert_eq!(lines.len(), want.len(), "{lines:?}");
+        for (line, (name, dtype, shape, total)) in lines.iter().zip(want) {
+            let f: Vec<&str> = line.split(' ').collect();
+            assert_eq!((f[0], f[1], f[2]), (name, dtype, shape.as_str()), "{line}");
+            let got: f64 = f[3].parse().unwrap();
+            assert!((got - total).abs() <= 1e-6 * total.abs().max(1.0), "{name}: numpy {got}, ours {total}");
+        }
+        assert!(shard.events.iter().any(|&e| e > 0), "the teacher flies, so the camera sees events");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
     fn an_interrupted_run_resumes_and_corruption_is_detected() {
         let (model, teacher, cfg) = tiny();
         let dir = tmp("resume");

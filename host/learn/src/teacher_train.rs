@@ -5,7 +5,7 @@
 //! training-curve plot.
 //!
 //! Files in the output directory: `last.safetensors` (resume point), `best.safetensors` (best
-//! validation score), `teacher.safetensors` (the final teacher), `log.csv`, `curve.svg`.
+//! validation score), `teacher.safetensors` (the final teacher), `log.csv`, `curve.svg`, `curve.png`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
