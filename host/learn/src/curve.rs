@@ -125,7 +125,18 @@ fn svg_to_png(svg: &Path, png: &Path) -> Result<(), String> {
     use resvg::{tiny_skia, usvg};
     let data = std::fs::read(svg).map_err(|e| e.to_string())?;
     let mut opt = usvg::Options::default();
-    opt.fontdb_mut().load_system_fonts();
+    let db = opt.fontdb_mut();
+    db.load_system_fonts();
+    // fontdb maps `sans-serif` to Arial; use a sans face this system has (DejaVu on Debian).
+    let families: Vec<String> = db.faces().filter_map(|f| f.families.first().map(|(n, _)| n.clone())).collect();
+    let sans = ["DejaVu Sans", "Liberation Sans", "Arial", "Helvetica"]
+        .into_iter()
+        .find(|want| families.iter().any(|f| f == want))
+        .map(str::to_owned)
+        .or_else(|| families.first().cloned());
+    if let Some(family) = sans {
+        db.set_sans_serif_family(family);
+    }
     let tree = usvg::Tree::from_data(&data, &opt).map_err(|e| e.to_string())?;
     let size = tree.size().to_int_size();
     let mut pixmap = tiny_skia::Pixmap::new(size.width(), size.height()).ok_or("empty image")?;

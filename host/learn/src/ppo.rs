@@ -99,7 +99,10 @@ pub struct PpoConfig {
     pub init_log_std: f64,
     /// Scale rewards by the running standard deviation of the discounted return.
     pub scale_rewards: bool,
-    /// Rollout inference backend.
+    /// Rollout inference backend. Plain Rust by default: over 899 updates of the quick preset the two
+    /// backends took the same time per update (0.776 s Rust, 0.781 s LibTorch: the batched forward is
+    /// faster, but LibTorch's OpenMP threads then slow the rayon simulator and the learner), and the
+    /// Rust path keeps LibTorch out of the environment loop (docs/benchmarks.md).
     pub inference: RolloutInference,
     /// Learner device.
     pub device: LearnDevice,
@@ -858,6 +861,22 @@ mod tests {
         }
         assert_eq!(resumed.checkpoint().unwrap(), straight.checkpoint().unwrap());
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    /// The device path: on a machine without a GPU (or a build without the `cuda` feature) it falls
+    /// back to the CPU; with one, the same update runs there.
+    #[test]
+    fn cuda_if_available_trains_on_whatever_device_there_is() {
+        let dev = LearnDevice::CudaIfAvailable.tch();
+        assert_eq!(dev.is_cuda(), tch::Cuda::is_available());
+        let cfg = PpoConfig { device: LearnDevice::CudaIfAvailable, updates: 2, ..reach_cfg(RolloutInference::Torch) };
+        let mut task = Reach::new(cfg.n_envs);
+        let mut ppo = Ppo::new(cfg, 2, &[0.0]).unwrap();
+        assert_eq!(ppo.net.vs.device(), dev);
+        for _ in 0..2 {
+            assert!(ppo.iterate(&mut task).unwrap().value_loss.is_finite());
+        }
+        assert!(ppo.checkpoint().unwrap().f32s("log_std").is_ok());
     }
 
     #[test]
