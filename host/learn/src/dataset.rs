@@ -182,7 +182,7 @@ impl Shard {
 }
 
 fn corrupt(path: &Path, why: String) -> LearnError {
-    LearnError::Checkpoint { path: path.to_path_buf(), why }
+    LearnError::Data { path: path.to_path_buf(), why }
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), LearnError> {
@@ -444,13 +444,12 @@ fn fly_shard(
         let scenario = Scenario::sample_training(model, rng);
         let cam_seed = rand::Rng::random::<u64>(rng);
         let env = Env::new(model.clone(), scenario);
-        let cam = EventCamera::new(&model.cfg.camera, dt, &env.state().scenario.forest, env.quad(), cam_seed)
-            .map_err(|e| corrupt(Path::new("event camera"), e.to_string()))?;
+        let cam = EventCamera::new(&model.cfg.camera, dt, &env.state().scenario.forest, env.quad(), cam_seed)?;
         Ok((env, cam))
     };
     let (mut sim, mut cam) = start(&mut rng)?;
     counts.fill(0);
-    cam.band_map(&mut band_map).map_err(|e| corrupt(Path::new("event camera"), e.to_string()))?;
+    cam.band_map(&mut band_map)?;
     for _ in 0..steps {
         let obs = sim.observation();
         let clean = teacher.action(obs);
@@ -473,12 +472,12 @@ fn fly_shard(
         if out.done.is_some() {
             (sim, cam) = start(&mut rng)?;
             counts.fill(0);
-            cam.band_map(&mut band_map).map_err(|e| corrupt(Path::new("event camera"), e.to_string()))?;
+            cam.band_map(&mut band_map)?;
             episode += 1;
             t = 0;
         } else {
-            cam.step(&before, &substeps, &mut counts).map_err(|e| corrupt(Path::new("event camera"), e.to_string()))?;
-            cam.band_map(&mut band_map).map_err(|e| corrupt(Path::new("event camera"), e.to_string()))?;
+            cam.step(&before, &substeps, &mut counts)?;
+            cam.band_map(&mut band_map)?;
             t += 1;
         }
     }

@@ -11,6 +11,9 @@ pub enum LearnError {
     /// The simulator refused an input.
     #[error(transparent)]
     Sim(#[from] evpilot_sim::SimError),
+    /// The event camera refused its input or settings.
+    #[error("event camera: {0}")]
+    Events(#[from] evpilot_sim::events::EventError),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {
@@ -22,6 +25,14 @@ pub enum LearnError {
     /// A checkpoint is not a readable safetensors file of the expected kind.
     #[error("checkpoint {path}: {why}")]
     Checkpoint {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// A dataset file is missing, torn or corrupted.
+    #[error("dataset {path}: {why}")]
+    Data {
         /// The file.
         path: PathBuf,
         /// What is wrong with it.
