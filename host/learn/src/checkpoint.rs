@@ -99,9 +99,7 @@ impl Checkpoint {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
-        let tmp = tmp_path(path);
-        std::fs::write(&tmp, buf).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        write_atomic(path, &buf)
     }
 
     /// Reads a checkpoint; any malformed content is a [`LearnError::Checkpoint`].
@@ -137,6 +135,13 @@ fn tmp_path(path: &Path) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
     name.push(".tmp");
     path.with_file_name(name)
+}
+
+/// Writes `bytes` to `path` through `<path>.tmp` and a rename, so a crash never leaves a torn file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), LearnError> {
+    let tmp = tmp_path(path);
+    std::fs::write(&tmp, bytes).map_err(|source| LearnError::Io { path: tmp.clone(), source })?;
+    std::fs::rename(&tmp, path).map_err(|source| LearnError::Io { path: path.to_path_buf(), source })
 }
 
 #[cfg(test)]

@@ -27,6 +27,7 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::checkpoint::write_atomic;
 use crate::error::LearnError;
 use crate::teacher::TeacherPolicy;
 
@@ -183,14 +184,6 @@ impl Shard {
 
 fn corrupt(path: &Path, why: String) -> LearnError {
     LearnError::Data { path: path.to_path_buf(), why }
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), LearnError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).map_err(|source| LearnError::Io { path: tmp.clone(), source })?;
-    std::fs::rename(&tmp, path).map_err(|source| LearnError::Io { path: path.to_path_buf(), source })
 }
 
 const CRC32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
