@@ -10,7 +10,7 @@ use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_sim::EnvModel;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
+use crate::pipeline::{PipelineConfig, Stage, StageDeps};
 
 /// Arguments of `evpilot dataset`.
 #[derive(Debug, clap::Args)]
@@ -40,10 +40,9 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
 pub fn dataset_stage(cfg: &PipelineConfig, run_dir: &Path, teacher_path: &Path) -> Result<(PathBuf, f64)> {
     let hash = cfg.stage_hash(StageDeps::DATASET)?;
     let stage = Stage::new(run_dir, "dataset", &hash);
-    let wall_path = stage.dir.join("wall_s.txt");
     if stage.is_done() {
         tracing::info!("stage dataset: output exists for config {hash}, skipped");
-        let wall = std::fs::read_to_string(&wall_path).ok().and_then(|w| w.trim().parse().ok()).unwrap_or(0.0);
+        let wall = stage.wall_s();
         return Ok((stage.dir, wall));
     }
     let model = EnvModel::new(cfg.sim.clone())?;
@@ -68,7 +67,7 @@ pub fn dataset_stage(cfg: &PipelineConfig, run_dir: &Path, teacher_path: &Path) 
         r.bytes as f64 / 1e6,
         stage.dir.display()
     );
-    write_atomic(&wall_path, format!("{wall:.3}").as_bytes())?;
+    stage.write_wall_s(wall)?;
     stage.mark_done()?;
     Ok((stage.dir, wall))
 }

@@ -134,13 +134,21 @@ impl Stage {
     pub fn mark_done(&self) -> Result<()> {
         write_atomic(&self.dir.join(".done"), self.hash.as_bytes())
     }
+
+    /// Records the stage's wall time in seconds, exactly (a re-run reports the same figure).
+    pub fn write_wall_s(&self, wall_s: f64) -> Result<()> {
+        write_atomic(&self.dir.join("wall_s.txt"), wall_s.to_string().as_bytes())
+    }
+
+    /// The wall time in seconds recorded by [`Stage::write_wall_s`], or 0 when there is none.
+    pub fn wall_s(&self) -> f64 {
+        std::fs::read_to_string(self.dir.join("wall_s.txt")).ok().and_then(|w| w.trim().parse().ok()).unwrap_or(0.0)
+    }
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename, so a crash never leaves a torn file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    Ok(evpilot_learn::checkpoint::write_atomic(path, bytes)?)
 }
 
 /// The scenario a one-flight command (`sim`, `render`) flies: test forest `test_forest` of the

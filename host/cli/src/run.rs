@@ -98,11 +98,9 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
     let hash = &cfg.stage_hash(StageDeps::REFERENCE)?;
     let stage = Stage::new(run_dir, name, hash);
     let json = stage.dir.join("eval.json");
-    let wall_path = stage.dir.join("wall_s.txt");
     if stage.is_done() && !force {
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
-        let wall_s = std::fs::read_to_string(&wall_path).ok().and_then(|w| w.trim().parse().ok()).unwrap_or(0.0);
-        return Ok(Method { stage: name, report: read_report(&json)?, wall_s });
+        return Ok(Method { stage: name, report: read_report(&json)?, wall_s: stage.wall_s() });
     }
     let model = EnvModel::new(cfg.sim.clone())?;
     let cases = eval::paper_cases();
@@ -128,7 +126,7 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
     let wall_s = t0.elapsed().as_secs_f64();
     tracing::info!("stage {name}: {} forests in {wall_s:.1} s", cases.len());
     report.write(&stage.dir)?;
-    write_atomic(&wall_path, format!("{wall_s:.3}").as_bytes())?;
+    stage.write_wall_s(wall_s)?;
     stage.mark_done()?;
     Ok(Method { stage: name, report, wall_s })
 }
