@@ -63,6 +63,35 @@ impl Checkpoint {
         }
     }
 
+    /// Adds every variable of `vs` (trainable and buffers such as BatchNorm statistics) under its name.
+    pub fn put_vars(&mut self, vs: &tch::nn::VarStore) {
+        for (name, t) in vs.variables() {
+            self.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), crate::mlp::tensor_to_vec(&t));
+        }
+    }
+
+    /// Copies the tensors named like the variables of `vs` into them; shapes must match.
+    pub fn load_vars(&self, vs: &tch::nn::VarStore) -> Result<(), LearnError> {
+        tch::no_grad(|| {
+            for (name, mut t) in vs.variables() {
+                let data = self.f32s(&name)?;
+                if data.len() != t.numel() {
+                    return Err(LearnError::Shape { name, expected: t.numel(), got: data.len() });
+                }
+                t.copy_(&tch::Tensor::from_slice(&data).reshape(t.size()).to_device(t.device()));
+            }
+            Ok(())
+        })
+    }
+
+    /// A metadata value parsed as `T`, or a [`LearnError::Checkpoint`] naming the key.
+    pub fn meta_parse<T: std::str::FromStr>(&self, path: &Path, key: &str) -> Result<T, LearnError> {
+        self.meta(path, key)?.parse().map_err(|_| LearnError::Checkpoint {
+            path: path.to_path_buf(),
+            why: format!("metadata `{key}` is malformed"),
+        })
+    }
+
     /// A metadata value, or a [`LearnError::Checkpoint`] naming the missing key.
     pub fn meta(&self, path: &Path, key: &str) -> Result<&str, LearnError> {
         self.metadata.get(key).map(String::as_str).ok_or_else(|| LearnError::Checkpoint {

@@ -187,6 +187,65 @@ fn draw(s: &Series, out: &Path, title: &str) -> Result<(), Box<dyn std::error::E
     Ok(())
 }
 
+/// Draws named columns of a CSV log against its first column, one panel per `(y label, columns)`
+/// with a logarithmic y axis (loss curves), into `out_svg` and the same name with `.png`. Empty
+/// cells and columns that are absent or never positive are skipped.
+pub fn plot_columns(csv: &Path, out_svg: &Path, title: &str, panels: &[(&str, &[&str])]) -> Result<(), LearnError> {
+    let text = std::fs::read_to_string(csv).map_err(|source| LearnError::Io { path: csv.to_path_buf(), source })?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let rows: Vec<Vec<Option<f64>>> =
+        lines.map(|l| l.split(',').map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite())).collect()).collect();
+    let series = |name: &str| -> Vec<(f64, f64)> {
+        let Some(k) = header.iter().position(|h| *h == name) else { return Vec::new() };
+        rows.iter().filter_map(|r| Some((r.first().copied()??, r.get(k).copied()??))).filter(|p| p.1 > 0.0).collect()
+    };
+    let panels: Vec<Panel<'_>> = panels
+        .iter()
+        .map(|(label, cols)| (*label, cols.iter().map(|c| (*c, series(c))).filter(|(_, s)| !s.is_empty()).collect()))
+        .collect();
+    let x_label = header.first().copied().unwrap_or("x");
+    let fail = |path: &Path, e: String| LearnError::Io { path: path.to_path_buf(), source: std::io::Error::other(e) };
+    draw_panels(&panels, x_label, out_svg, title).map_err(|e| fail(out_svg, e.to_string()))?;
+    let png = out_svg.with_extension("png");
+    svg_to_png(out_svg, &png).map_err(|e| fail(&png, e))
+}
+
+/// A panel: y label and named series of (x, y) points.
+type Panel<'a> = (&'a str, Vec<(&'a str, Vec<(f64, f64)>)>);
+
+fn draw_panels(panels: &[Panel<'_>], x_label: &str, out: &Path, title: &str) -> Result<(), Box<dyn std::error::Error>> {
+    let root = SVGBackend::new(out, (900, 350 * panels.len().max(1) as u32)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let root = root.titled(title, ("sans-serif", 22))?;
+    let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+    for (area, (label, series)) in root.split_evenly((panels.len().max(1), 1)).iter().zip(panels) {
+        let points = series.iter().flat_map(|(_, s)| s.iter());
+        let x_max = points.clone().map(|p| p.0).fold(1.0, f64::max);
+        let (lo, hi) = points.fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let (lo, hi) = if lo > hi { (1e-3, 1.0) } else { (lo * 0.8, hi * 1.25) };
+        let mut c = ChartBuilder::on(area)
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(65)
+            .build_cartesian_2d(0.0..x_max, (lo..hi).log_scale())?;
+        c.configure_mesh().x_desc(x_label).y_desc(*label).draw()?;
+        for ((name, s), colour) in series.iter().zip(colours.iter().cycle()) {
+            let colour = *colour;
+            c.draw_series(LineSeries::new(s.iter().copied(), colour.stroke_width(2)))?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        }
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -220,6 +279,9 @@ mod tests {
         truncate(&log, 4).unwrap();
         assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 5);
         plot(&log, &dir.join("curve.svg"), "test").unwrap();
+        plot_columns(&log, &dir.join("loss.svg"), "losses", &[("return", &["mean_return", "absent"])]).unwrap();
+        let svg = std::fs::read_to_string(dir.join("loss.svg")).unwrap();
+        assert!(svg.contains("mean_return") && !svg.contains("absent"), "legend names the drawn columns only");
         assert!(std::fs::read_to_string(dir.join("curve.svg")).unwrap().contains("<svg"));
         let png = std::fs::read(dir.join("curve.png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");

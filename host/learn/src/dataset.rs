@@ -478,13 +478,14 @@ fn fly_shard(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::ppo::{Ppo, PpoConfig};
     use evpilot_sim::SimConfig;
     use evpilot_sim::events::camera_rig::EventCameraConfig;
 
-    fn tiny() -> (EnvModel, TeacherPolicy, DatasetConfig) {
+    /// A 48×36 camera (12×16×2 stacks), an untrained teacher and a 2 × 7-step dataset config.
+    pub(crate) fn tiny() -> (EnvModel, TeacherPolicy, DatasetConfig) {
         let camera =
             EventCameraConfig { width_px: 48, height_px: 36, frames_per_step: 2, bins: 1, ..Default::default() };
         let sim = SimConfig { camera, ..Default::default() };
@@ -494,7 +495,8 @@ mod tests {
         (model, teacher, DatasetConfig { n_envs: 2, steps_per_env: 7, shard_steps: 3, action_noise_std: 0.05 })
     }
 
-    fn tmp(name: &str) -> PathBuf {
+    /// A fresh temporary directory for test `name`.
+    pub(crate) fn tmp(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("evpilot-dataset-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         d

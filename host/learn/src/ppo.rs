@@ -622,9 +622,7 @@ impl Ppo {
     /// Everything needed to resume training or to fly the policy, as a checkpoint.
     pub fn checkpoint(&self) -> Result<Checkpoint, LearnError> {
         let mut c = Checkpoint::default();
-        for (name, t) in self.net.vs.variables() {
-            c.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), tensor_to_vec(&t));
-        }
+        c.put_vars(&self.net.vs);
         for (name, t) in self.adam.state() {
             c.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), tensor_to_vec(t));
         }
@@ -651,22 +649,8 @@ impl Ppo {
                 why: format!("network {spec:?} differs from the configured {:?}", ppo.net.actor_spec),
             });
         }
-        tch::no_grad(|| {
-            for (name, mut t) in ppo.net.vs.variables() {
-                let data = c.f32s(&name)?;
-                if data.len() != t.numel() {
-                    return Err(LearnError::Shape { name, expected: t.numel(), got: data.len() });
-                }
-                t.copy_(&Tensor::from_slice(&data).reshape(t.size()));
-            }
-            Ok::<_, LearnError>(())
-        })?;
-        let parse = |key: &str| -> Result<u64, LearnError> {
-            c.meta(path, key)?.parse().map_err(|_| LearnError::Checkpoint {
-                path: path.to_path_buf(),
-                why: format!("metadata `{key}` is not a number"),
-            })
-        };
+        c.load_vars(&ppo.net.vs)?;
+        let parse = |key: &str| c.meta_parse::<u64>(path, key);
         ppo.adam.restore(parse("adam_steps")? as i64, |name| c.f32s(name))?;
         ppo.obs_norm = crate::teacher::get_norm(c, "obs_norm")?;
         ppo.ret_norm = crate::teacher::get_norm(c, "ret_norm")?;

@@ -96,6 +96,8 @@ pub struct StudentConfig {
     pub state: StateInputs,
     /// Hidden widths of the auxiliary decoders (3 hidden = 4 layers).
     pub aux_hidden: Vec<usize>,
+    /// Event counts are clipped to this and divided by it before the encoder (input in [0, 1]).
+    pub event_clip: u16,
 }
 
 impl Default for StudentConfig {
@@ -115,6 +117,7 @@ impl Default for StudentConfig {
             head_hidden: 128,
             state: StateInputs::Full,
             aux_hidden: vec![256, 256, 256],
+            event_clip: 8,
         }
     }
 }
@@ -155,6 +158,9 @@ impl StudentConfig {
         }
         if self.conv_gru_after.iter().any(|&s| s == 0 || s > self.stages) {
             return bad("student.conv_gru_after", format!("{:?}", self.conv_gru_after), "stages in 1 ..= stages");
+        }
+        if self.event_clip == 0 {
+            return bad("student.event_clip", "0".into(), "≥ 1");
         }
         let widths = [self.feature_dim, self.projection_hidden, self.vector_width, self.fusion_width, self.head_hidden];
         if widths.contains(&0) || self.approx_hidden.contains(&0) || self.aux_hidden.contains(&0) {
@@ -270,6 +276,14 @@ pub struct EncoderState {
 }
 
 impl EncoderState {
+    /// Zeroes the state of the batch lanes where `keep` (`[B]`, 0 or 1) is 0: those lanes start a new
+    /// sequence.
+    pub fn reset_lanes(&mut self, keep: &Tensor) {
+        for h in self.hidden.iter_mut().flatten() {
+            *h = &*h * keep.to_device(h.device()).view([-1, 1, 1, 1]);
+        }
+    }
+
     /// Cuts the gradient history (truncated BPTT) while keeping the values.
     pub fn detach(&mut self) {
         for h in self.hidden.iter_mut().flatten() {
@@ -336,6 +350,11 @@ impl EventEncoder {
         let pooled = h.mean_dim([2i64, 3].as_slice(), false, Kind::Float);
         pooled.apply(&self.proj1).relu().apply(&self.proj2)
     }
+}
+
+/// The encoder input for event counts: `min(count, clip) / clip`.
+pub fn event_input(count: u16, clip: u16) -> f32 {
+    f32::from(count.min(clip)) / f32::from(clip)
 }
 
 /// F̂_S: the approximate student MLP spec (`obs_dim → approx_hidden → feature_dim`).
