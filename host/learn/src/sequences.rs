@@ -225,7 +225,7 @@ mod tests {
     fn event_batch_is_channels_first_and_clipped() {
         let s = seqs(&[2]);
         let x = s.event_batch(&[Some(1), None], 8, Device::Cpu);
-        assert_eq!(x.size(), [2, 4, 1, 2]);
+        assert_eq!(x.size(), [2, 2, 1, 2], "B, C, H, W");
         // Row 1 in HWC: pixel 0 = [1, 0], pixel 1 = [1, 30]; channels first: [1, 1 | 0, 30] / 8,
         // clipped at 1.
         let v: Vec<f32> = Vec::try_from(x.flatten(0, -1)).unwrap();
