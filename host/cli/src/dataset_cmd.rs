@@ -6,8 +6,10 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use evpilot_learn::dataset;
+use evpilot_learn::real::SyntheticReal;
 use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_sim::EnvModel;
+use evpilot_sim::events::camera_rig::DomainShift;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::pipeline::{PipelineConfig, Stage, StageDeps};
@@ -38,28 +40,65 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
 /// Generates the dataset unless it is complete for the config hash; returns its directory and the
 /// generation wall time, s (of the run that generated it).
 pub fn dataset_stage(cfg: &PipelineConfig, run_dir: &Path, teacher_path: &Path) -> Result<(PathBuf, f64)> {
-    let hash = cfg.stage_hash(StageDeps::DATASET)?;
-    let stage = Stage::new(run_dir, "dataset", &hash);
+    let sim =
+        Rendering { stage: "dataset", deps: StageDeps::DATASET, sim: cfg.sim.clone(), shift: DomainShift::default() };
+    render_stage(cfg, run_dir, teacher_path, sim, &cfg.dataset)
+}
+
+/// Generates the synthetic shifted-domain stand-in for real-world data into `real/` unless it is
+/// complete for the config hash; returns its directory and generation wall time, s.
+pub fn synthetic_real_stage(
+    cfg: &PipelineConfig,
+    run_dir: &Path,
+    teacher_path: &Path,
+    synthetic: &SyntheticReal,
+) -> Result<(PathBuf, f64)> {
+    let mut sim = cfg.sim.clone();
+    sim.camera = synthetic.camera(&cfg.sim.camera);
+    let r = Rendering { stage: "real", deps: StageDeps::REAL, sim, shift: synthetic.shift };
+    render_stage(cfg, run_dir, teacher_path, r, &synthetic.dataset)
+}
+
+/// What a rendering stage renders.
+struct Rendering {
+    stage: &'static str,
+    deps: StageDeps,
+    sim: evpilot_sim::SimConfig,
+    shift: DomainShift,
+}
+
+fn render_stage(
+    cfg: &PipelineConfig,
+    run_dir: &Path,
+    teacher_path: &Path,
+    what: Rendering,
+    d: &dataset::DatasetConfig,
+) -> Result<(PathBuf, f64)> {
+    let name = what.stage;
+    let hash = cfg.stage_hash(what.deps)?;
+    let stage = Stage::new(run_dir, name, &hash);
     if stage.is_done() {
-        tracing::info!("stage dataset: output exists for config {hash}, skipped");
+        tracing::info!("stage {name}: output exists for config {hash}, skipped");
         let wall = stage.wall_s();
         return Ok((stage.dir, wall));
     }
-    let model = EnvModel::new(cfg.sim.clone())?;
+    let model = EnvModel::new(what.sim)?;
     let teacher = TeacherPolicy::load(teacher_path)
         .with_context(|| format!("loading the teacher {} (run `evpilot teacher` first)", teacher_path.display()))?;
-    let d = &cfg.dataset;
     let total = (d.n_envs * d.steps_per_env) as u64;
     let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template("dataset {bar:30} {pos}/{len} steps [{elapsed} < {eta}] {per_sec}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(&format!(
+            "{name} {{bar:30}} {{pos}}/{{len}} steps [{{elapsed}} < {{eta}}] {{per_sec}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let t0 = Instant::now();
-    let r = dataset::generate(&model, &teacher, d, cfg.seed, &hash, &stage.dir, &|steps| bar.inc(steps as u64))?;
+    let on_shard = |steps: usize| bar.inc(steps as u64);
+    let r = dataset::generate(&model, &teacher, d, what.shift, cfg.seed, &hash, &stage.dir, &on_shard)?;
     bar.finish_and_clear();
     let wall = t0.elapsed().as_secs_f64();
     println!(
-        "dataset: {} shards written ({} steps, {:.0} steps/s), {} kept from an earlier run; {:.1} MB on disk in {}",
+        "{name}: {} shards written ({} steps, {:.0} steps/s), {} kept from an earlier run; {:.1} MB on disk in {}",
         r.written,
         r.steps_written,
         r.steps_written as f64 / wall.max(1e-9),

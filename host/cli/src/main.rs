@@ -8,6 +8,7 @@ mod bench_ppo;
 mod bench_render;
 mod dataset_cmd;
 mod events_cmd;
+mod offline_cmd;
 mod pipeline;
 mod render_cmd;
 mod run;
@@ -51,6 +52,9 @@ enum Command {
     Teacher(teacher_cmd::TeacherArgs),
     /// Render the offline event dataset with the run's teacher into `runs/<name>/dataset/` (resumes).
     Dataset(dataset_cmd::DatasetArgs),
+    /// Train the event student, approximate student and auxiliary decoders offline on the run's
+    /// dataset (and real-world set) into `runs/<name>/offline/`, precompute h_S, evaluate the BC student.
+    Offline(offline_cmd::OfflineArgs),
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
@@ -101,6 +105,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Sim(args) => sim::run(&args),
         Command::Teacher(args) => teacher_cmd::run(&args),
         Command::Dataset(args) => dataset_cmd::run(&args),
+        Command::Offline(args) => offline_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),

@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::DatasetConfig;
+use evpilot_learn::offline::OfflineConfig;
+use evpilot_learn::real::RealConfig;
 use evpilot_learn::student::StudentConfig;
 use evpilot_learn::teacher_train::TeacherConfig;
 use evpilot_sim::{EnvModel, Scenario, SimConfig, testset};
@@ -31,6 +33,12 @@ pub struct PipelineConfig {
     /// Student network sizes.
     #[serde(default)]
     pub student: StudentConfig,
+    /// Real-world auxiliary data of offline training.
+    #[serde(default)]
+    pub real: RealConfig,
+    /// Offline training section.
+    #[serde(default)]
+    pub offline: OfflineConfig,
 }
 
 impl PipelineConfig {
@@ -45,6 +53,8 @@ impl PipelineConfig {
         cfg.teacher.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.dataset.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.student.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.real.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.offline.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -109,6 +119,35 @@ impl StageDeps {
         "sim.camera",
         "teacher",
         "dataset",
+    ]);
+    /// The real-world set (the synthetic stand-in is rendered with the teacher).
+    pub const REAL: Self = Self(&[
+        "seed",
+        "sim.quad",
+        "sim.dynamics",
+        "sim.world",
+        "sim.sensor",
+        "sim.task",
+        "sim.reward",
+        "sim.camera",
+        "teacher",
+        "real",
+    ]);
+    /// Offline training and the student's evaluation: the dataset, the real set, the student.
+    pub const OFFLINE: Self = Self(&[
+        "seed",
+        "sim.quad",
+        "sim.dynamics",
+        "sim.world",
+        "sim.sensor",
+        "sim.task",
+        "sim.reward",
+        "sim.camera",
+        "teacher",
+        "dataset",
+        "real",
+        "student",
+        "offline",
     ]);
 }
 

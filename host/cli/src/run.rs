@@ -5,8 +5,10 @@
 //! (`evpilot_learn::eval`): `teacher`, the PPO state teacher (trained, then evaluated); `sim-eval`, the
 //! scripted hover-and-go reference controller flying the simulator directly; and `sil-msp`, the same
 //! controller flying through MSP bytes and the simulated Betaflight-style flight controller of
-//! `evpilot-hil`; then `dataset`, the offline event dataset rendered with the teacher. The later
-//! event stages (offline, online, export, sil with the blob) are added by their issues.
+//! `evpilot-hil`; then `dataset`, the offline event dataset rendered with the teacher, and `offline`,
+//! offline training of the students (with the `real` stand-in or M3ED) and the BC event student
+//! flying the test forests with online rendering. The later stages (online, export, sil with the
+//! blob) are added by their issues.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -22,12 +24,15 @@ use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
 use evpilot_sim::{EnvModel, Policy, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::offline_cmd::OfflineSummary;
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
 use crate::teacher_cmd::teacher_stage;
 
 /// One evaluated method of the report.
 struct Method {
     stage: &'static str,
+    /// Where its per-run plots are, relative to the run directory.
+    plots: &'static str,
     report: EvalReport,
     wall_s: f64,
 }
@@ -41,21 +46,24 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     write_atomic(&run_dir.join("config.resolved.toml"), cfg.resolved_toml()?.as_bytes())?;
     tracing::info!(run = %run_dir.display(), hash, "main job");
 
-    let t0 = Instant::now();
     teacher_stage(&cfg, &run_dir, true, force)?;
     let teacher_eval = run_dir.join("teacher").join("eval").join("eval.json");
     let mut methods =
-        vec![Method { stage: "teacher", report: read_report(&teacher_eval)?, wall_s: t0.elapsed().as_secs_f64() }];
+        vec![Method { stage: "teacher", plots: "teacher/eval", report: read_report(&teacher_eval)?, wall_s: 0.0 }];
     for c in [Reference::Direct, Reference::MspLoop] {
         methods.push(reference_stage(&cfg, &run_dir, force, c)?);
     }
     let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
     let (dataset_dir, dataset_s) = crate::dataset_cmd::dataset_stage(&cfg, &run_dir, &teacher_path)?;
     let dataset = evpilot_learn::dataset::Dataset::open(&dataset_dir)?;
+    let use_real = cfg.offline.use_real;
+    let (_, offline) = crate::offline_cmd::offline_stage(&cfg, &run_dir, use_real, true, force)?;
+    let plots = if use_real { "offline/eval" } else { "offline-no-real/eval" };
+    methods.push(Method { stage: "offline", plots, report: offline.eval.clone(), wall_s: offline.eval_wall_s });
     let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
         .ok()
         .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
-    let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s));
+    let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &offline);
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
     println!("{report}");
@@ -100,7 +108,7 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
     let json = stage.dir.join("eval.json");
     if stage.is_done() && !force {
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
-        return Ok(Method { stage: name, report: read_report(&json)?, wall_s: stage.wall_s() });
+        return Ok(Method { stage: name, plots: name, report: read_report(&json)?, wall_s: stage.wall_s() });
     }
     let model = EnvModel::new(cfg.sim.clone())?;
     let cases = eval::paper_cases();
@@ -128,7 +136,7 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
     report.write(&stage.dir)?;
     stage.write_wall_s(wall_s)?;
     stage.mark_done()?;
-    Ok(Method { stage: name, report, wall_s })
+    Ok(Method { stage: name, plots: name, report, wall_s })
 }
 
 fn report(
@@ -137,6 +145,7 @@ fn report(
     methods: &[Method],
     teacher_train_s: Option<f64>,
     dataset: (&evpilot_learn::dataset::Dataset, f64),
+    offline: &OfflineSummary,
 ) -> String {
     let mut r = String::new();
     let _ = writeln!(r, "# evpilot run `{}`\n\nConfig hash `{hash}`, seed {}.\n", cfg.name, cfg.seed);
@@ -165,7 +174,7 @@ fn report(
         let _ = writeln!(r, "{row}|");
     }
     for m in methods {
-        let dir = if m.stage == "teacher" { "teacher/eval" } else { m.stage };
+        let dir = m.plots;
         let _ =
             writeln!(r, "\n### {}\n\nPlots: `{dir}/runNN.svg`, trajectories: `{dir}/runNN.csv`.\n", m.report.policy);
         let _ = writeln!(r, "| Forest | δ | End | Progress [m] | Mean speed [m/s] |\n|---|---|---|---|---|");
@@ -182,10 +191,17 @@ fn report(
         let _ = writeln!(r, "| teacher (PPO training, from `teacher/log.csv`; curve: `teacher/curve.svg`) | {t:.1} |");
     }
     for m in methods.iter().filter(|m| m.stage != "teacher") {
-        let _ = writeln!(r, "| {} (evaluation) | {:.2} |", m.stage, m.wall_s);
+        let online = if m.stage == "offline" { ", events rendered online" } else { "" };
+        let _ = writeln!(r, "| {} (evaluation{online}) | {:.2} |", m.stage, m.wall_s);
     }
     let (ds, ds_s) = dataset;
     let _ = writeln!(r, "| dataset (teacher rollouts + event rendering) | {ds_s:.1} |");
+    let o = offline;
+    if let Some(src) = &o.real_source {
+        let _ = writeln!(r, "| real-world set ({src}) | {:.1} |", o.real_wall_s);
+    }
+    let _ = writeln!(r, "| offline training (curve: `offline/curve.svg`) | {:.1} |", o.train_wall_s);
+    let _ = writeln!(r, "| h_S precomputation | {:.1} |", o.features_wall_s);
     let m = &ds.manifest;
     let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
     let [h, w, c] = m.shapes.events_hwc;
@@ -196,6 +212,18 @@ fn report(
         m.shards.len(),
         m.config.n_envs,
         bytes as f64 / 1e6
+    );
+    let h = &o.holdout;
+    let _ = writeln!(
+        r,
+        "\n## Offline training (paper Table 4 columns, held-out shards)\n\nReal-world data: {}.\n\n\
+         | Rows | Action MSE event–teacher | Action MSE approx.–teacher | Feature L1 event–approx. |\n|---|---|---|---|\n\
+         | {} | {:.4} | {:.4} | {:.4} |",
+        o.real_source.as_deref().unwrap_or("none (BC w/o real data)"),
+        h.rows,
+        h.event_action_mse,
+        h.approx_action_mse,
+        h.feature_l1
     );
     r
 }

@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use evpilot_learn::checkpoint::Checkpoint;
 use evpilot_learn::eval::{self, EvalCase};
+use evpilot_learn::event_pilot::evaluate_student;
 use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_learn::teacher_train::{self, TeacherFiles};
 use evpilot_sim::{EnvModel, Policy};
@@ -84,7 +86,8 @@ pub fn teacher_stage(cfg: &PipelineConfig, run_dir: &Path, resume: bool, force: 
 /// Arguments of `evpilot eval`.
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
-    /// Policy checkpoint (a teacher's `teacher.safetensors`).
+    /// Policy checkpoint: a teacher's `teacher.safetensors` or an event student's `student.safetensors`
+    /// (flown with events rendered online by the config's camera).
     #[arg(long)]
     pub policy: PathBuf,
     /// Run config whose simulator settings to fly with (defaults: the built-in simulator defaults).
@@ -108,9 +111,6 @@ pub fn eval_cmd(args: &EvalArgs) -> Result<()> {
         None => evpilot_sim::SimConfig::default(),
     };
     let model = EnvModel::new(sim)?;
-    let policy =
-        TeacherPolicy::load(&args.policy).with_context(|| format!("loading policy {}", args.policy.display()))?;
-    policy.check_obs_dim(model.obs_dim()).context("policy and simulator config disagree")?;
     if !args.density.is_empty() && args.seeds.is_empty() {
         anyhow::bail!("--density needs --seeds (the paper's test forests have fixed densities)");
     }
@@ -128,7 +128,20 @@ pub fn eval_cmd(args: &EvalArgs) -> Result<()> {
         None => args.policy.parent().unwrap_or(Path::new(".")).join("eval"),
     };
     let label = format!("policy {}", args.policy.display());
-    let report = eval_to_dir(&model, &label, &cases, &policy, &out)?;
+    let ckpt = Checkpoint::load(&args.policy).with_context(|| format!("loading policy {}", args.policy.display()))?;
+    let report = if ckpt.metadata.get("format").map(String::as_str) == Some(evpilot_learn::student_model::FORMAT) {
+        // An event student: events are rendered online with the config's camera.
+        let bar = eval_bar(cases.len());
+        let r = evaluate_student(&model, &label, &cases, &args.policy, Some(&out), &|| bar.inc(1))?;
+        bar.finish_and_clear();
+        r.write(&out)?;
+        r
+    } else {
+        let policy =
+            TeacherPolicy::load(&args.policy).with_context(|| format!("loading policy {}", args.policy.display()))?;
+        policy.check_obs_dim(model.obs_dim()).context("policy and simulator config disagree")?;
+        eval_to_dir(&model, &label, &cases, &policy, &out)?
+    };
     print!("{}", summary_lines(&report));
     println!("wrote {}/eval.json, eval.md and run plots", out.display());
     Ok(())
@@ -142,15 +155,19 @@ fn eval_to_dir(
     policy: &TeacherPolicy,
     out: &Path,
 ) -> Result<eval::EvalReport> {
-    let bar = ProgressBar::new(cases.len() as u64).with_style(
-        ProgressStyle::with_template("eval {bar:30} {pos}/{len} runs [{elapsed}]")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar = eval_bar(cases.len());
     let make = || Box::new(policy.clone()) as Box<dyn Policy>;
     let report = eval::evaluate_policy(model, label, cases, &make, Some(out), &|| bar.inc(1))?;
     bar.finish_and_clear();
     report.write(out)?;
     Ok(report)
+}
+
+fn eval_bar(runs: usize) -> ProgressBar {
+    ProgressBar::new(runs as u64).with_style(
+        ProgressStyle::with_template("eval {bar:30} {pos}/{len} runs [{elapsed}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    )
 }
 
 fn summary_lines(r: &eval::EvalReport) -> String {

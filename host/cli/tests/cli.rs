@@ -189,6 +189,15 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     let camera: toml::Table = toml::from_str("width_px = 48\nheight_px = 36\nframes_per_step = 2\nbins = 1\n").unwrap();
     let sim = table.get_mut("sim").and_then(|s| s.as_table_mut()).unwrap();
     sim.insert("camera".into(), camera.into());
+    let real: toml::Table =
+        toml::from_str("source = \"synthetic\"\n[dataset]\nn_envs = 1\nsteps_per_env = 6\nshard_steps = 3\n").unwrap();
+    table.insert("real".into(), real.into());
+    let offline: toml::Table = toml::from_str(
+        "iterations = 3\nbatch_sequences = 2\nbptt_steps = 2\nburn_in_steps = 1\nholdout_fraction = 0.25\n\
+         eval_every = 2\ncheckpoint_every = 1\neval_lanes = 2\n",
+    )
+    .unwrap();
+    table.insert("offline".into(), offline.into());
     let path = dir.join(format!("tiny{updates}.toml"));
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     path
@@ -205,7 +214,13 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("| PPO state teacher |"), "{report}");
     assert!(report.contains("| scripted hover-and-go (reference"), "{report}");
     assert!(report.contains("via MSP + simulated FC"), "{report}");
-    assert_eq!(report.matches("| 19 | 0.05 |").count(), 3, "per-forest rows for the three stages");
+    assert_eq!(report.matches("| 19 | 0.05 |").count(), 4, "per-forest rows for the four evaluations");
+    assert!(report.contains("| BC event student (offline) |"), "{report}");
+    assert!(report.contains("Action MSE event–teacher") && report.contains("synthetic shifted-domain"), "{report}");
+    for f in ["student.safetensors", "features.safetensors", "log.csv", "curve.svg", "eval/eval.json", "summary.json"] {
+        assert!(d.join("runs/tiny/offline").join(f).exists(), "offline/{f}");
+    }
+    assert!(d.join("runs/tiny/real/manifest.json").exists(), "the stand-in real-world set");
     for f in ["log.csv", "curve.svg", "teacher.safetensors", "last.safetensors", "eval/eval.json", "eval/run19.svg"] {
         assert!(d.join("runs/tiny/teacher").join(f).exists(), "teacher/{f}");
     }
@@ -216,8 +231,27 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 4);
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 5);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
+    // The event student flies given forests with `evpilot eval`, rendering events online.
+    let student = d.join("runs/tiny/offline/student.safetensors");
+    let o = evpilot(
+        &[
+            "eval",
+            "--policy",
+            student.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--seeds",
+            "3,4",
+            "--out",
+            "se",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let eval = std::fs::read_to_string(d.join("se/eval.json")).unwrap();
+    assert_eq!(eval.matches("\"seed\"").count(), 4, "2 seeds × 2 densities: {eval}");
     std::fs::remove_dir_all(&d).unwrap();
 }
 

@@ -18,7 +18,7 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use evpilot_sim::events::camera_rig::EventCamera;
+use evpilot_sim::events::camera_rig::{DomainShift, EventCamera};
 use evpilot_sim::{Env, EnvModel, Scenario};
 use npyz::WriterBuilder;
 use rand::SeedableRng;
@@ -331,11 +331,14 @@ pub fn shapes_of(model: &EnvModel) -> Shapes {
     }
 }
 
-/// Generates (or completes) the dataset in `dir`; `on_shard` is called after each shard with its rows.
+/// Generates (or completes) the dataset in `dir`, the camera seeing the world through `shift` (the
+/// default for the simulated dataset); `on_shard` is called after each shard with its rows.
+#[allow(clippy::too_many_arguments)]
 pub fn generate(
     model: &EnvModel,
     teacher: &TeacherPolicy,
     cfg: &DatasetConfig,
+    shift: DomainShift,
     seed: u64,
     config_hash: &str,
     dir: &Path,
@@ -375,7 +378,7 @@ pub fn generate(
         .par_iter()
         .map(|&(env, chunk)| {
             let steps = cfg.shard_steps.min(cfg.steps_per_env - chunk * cfg.shard_steps);
-            let shard = fly_shard(model, teacher, cfg, seed, env, chunk, steps)?;
+            let shard = fly_shard(model, teacher, cfg, shift, seed, env, chunk, steps)?;
             let bytes = encode(&shard, &shapes).map_err(|e| corrupt(dir, e))?;
             let file = format!("shard-e{env:03}-c{chunk:04}.npz");
             write_atomic(&dir.join(&file), &bytes)?;
@@ -408,10 +411,12 @@ pub fn generate(
 }
 
 /// Flies one shard: `steps` rows of env `env`, chunk `chunk`.
+#[allow(clippy::too_many_arguments)]
 fn fly_shard(
     model: &EnvModel,
     teacher: &TeacherPolicy,
     cfg: &DatasetConfig,
+    shift: DomainShift,
     seed: u64,
     env: usize,
     chunk: usize,
@@ -437,7 +442,8 @@ fn fly_shard(
         let scenario = Scenario::sample_training(model, rng);
         let cam_seed = rand::Rng::random::<u64>(rng);
         let env = Env::new(model.clone(), scenario);
-        let cam = EventCamera::new(&model.cfg.camera, dt, &env.state().scenario.forest, env.quad(), cam_seed)?;
+        let cam =
+            EventCamera::shifted(&model.cfg.camera, shift, dt, &env.state().scenario.forest, env.quad(), cam_seed)?;
         Ok((env, cam))
     };
     let (mut sim, mut cam) = start(&mut rng)?;
@@ -511,7 +517,7 @@ pub(crate) mod tests {
     fn written_shards_read_back_identically() {
         let (model, teacher, cfg) = tiny();
         let dir = tmp("roundtrip");
-        let r = generate(&model, &teacher, &cfg, 5, "h", &dir, &|_| ()).unwrap();
+        let r = generate(&model, &teacher, &cfg, DomainShift::default(), 5, "h", &dir, &|_| ()).unwrap();
         assert_eq!((r.written, r.kept, r.steps_written), (6, 0, 14), "2 envs × 3 chunks (3 + 3 + 1 steps)");
         let ds = Dataset::open(&dir).unwrap();
         assert_eq!(ds.manifest.total_steps(), 14);
@@ -519,7 +525,7 @@ pub(crate) mod tests {
         assert_eq!(shapes.events_hwc, [12, 16, 2]);
         for (i, e) in ds.manifest.shards.iter().enumerate() {
             let read = ds.shard(i).unwrap();
-            let again = fly_shard(&model, &teacher, &cfg, 5, e.env, e.chunk, e.steps).unwrap();
+            let again = fly_shard(&model, &teacher, &cfg, DomainShift::default(), 5, e.env, e.chunk, e.steps).unwrap();
             assert_eq!(read, again, "shard {i}");
             assert_eq!(read.events.len(), e.steps * 12 * 16 * 2);
             assert_eq!(read.step[0], 0);
@@ -532,7 +538,7 @@ pub(crate) mod tests {
     fn numpy_reads_the_shards() {
         let (model, teacher, cfg) = tiny();
         let dir = tmp("numpy");
-        generate(&model, &teacher, &cfg, 9, "h", &dir, &|_| ()).unwrap();
+        generate(&model, &teacher, &cfg, DomainShift::default(), 9, "h", &dir, &|_| ()).unwrap();
         let ds = Dataset::open(&dir).unwrap();
         let shard = ds.shard(0).unwrap();
         let path = dir.join(&ds.manifest.shards[0].file).display().to_string();
@@ -564,7 +570,7 @@ pub(crate) mod tests {
     fn an_interrupted_run_resumes_and_corruption_is_detected() {
         let (model, teacher, cfg) = tiny();
         let dir = tmp("resume");
-        generate(&model, &teacher, &cfg, 5, "h", &dir, &|_| ()).unwrap();
+        generate(&model, &teacher, &cfg, DomainShift::default(), 5, "h", &dir, &|_| ()).unwrap();
         let complete = files(&dir);
         // A writer killed mid-run: one shard never listed, one torn, a stray temporary file.
         let mut m = Manifest::read(&dir).unwrap();
@@ -575,7 +581,7 @@ pub(crate) mod tests {
         let bytes = std::fs::read(&torn).unwrap();
         std::fs::write(&torn, &bytes[..bytes.len() / 2]).unwrap();
         std::fs::write(dir.join("shard-e001-c0002.npz.tmp"), b"partial").unwrap();
-        let r = generate(&model, &teacher, &cfg, 5, "h", &dir, &|_| ()).unwrap();
+        let r = generate(&model, &teacher, &cfg, DomainShift::default(), 5, "h", &dir, &|_| ()).unwrap();
         assert_eq!((r.written, r.kept), (2, 4));
         assert_eq!(files(&dir), complete, "the resumed dataset is byte-identical");
 

@@ -712,7 +712,7 @@ mod tests {
         let (model, teacher, _) = tiny();
         let dir = tmp(name);
         let cfg = DatasetConfig { n_envs: 2, steps_per_env: 40, shard_steps: 20, action_noise_std: 0.05 };
-        generate(&model, &teacher, &cfg, 3, "h", &dir, &|_| ()).unwrap();
+        generate(&model, &teacher, &cfg, Default::default(), 3, "h", &dir, &|_| ()).unwrap();
         Dataset::open(&dir).unwrap()
     }
 

@@ -8,6 +8,7 @@ use evpilot_core::event_stack::EventStackSpec;
 use serde::{Deserialize, Serialize};
 
 use super::band::BandGenerator;
+use super::noise::NoiseModel;
 use super::{EventError, pixel_thresholds};
 use crate::dynamics::QuadState;
 use crate::error::ConfigError;
@@ -124,10 +125,68 @@ impl EventCameraConfig {
     }
 }
 
+/// A deliberate change of appearance and sensor against the simulator's camera, for a synthetic
+/// "real-world" domain: texture frequency, lighting (`I' = gain · I^gamma`, clipped to [0, 1]) and
+/// v2e-style sensor noise. The default changes nothing.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DomainShift {
+    /// Spatial frequency multiplier of the bark and ground textures.
+    pub texture_scale: f64,
+    /// Lighting gain.
+    pub light_gain: f64,
+    /// Lighting gamma.
+    pub light_gamma: f64,
+    /// Shot-noise events per pixel per second (half ON, half OFF).
+    pub shot_noise_hz: f64,
+    /// Leak (ON) events per pixel per second.
+    pub leak_noise_hz: f64,
+}
+
+impl Default for DomainShift {
+    fn default() -> Self {
+        Self { texture_scale: 1.0, light_gain: 1.0, light_gamma: 1.0, shot_noise_hz: 0.0, leak_noise_hz: 0.0 }
+    }
+}
+
+impl DomainShift {
+    /// Checks ranges; errors name the field (`real.shift.<field>`).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        for (field, v) in [
+            ("real.shift.texture_scale", self.texture_scale),
+            ("real.shift.light_gain", self.light_gain),
+            ("real.shift.light_gamma", self.light_gamma),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ConfigError::out_of_range(field, v, "> 0"));
+            }
+        }
+        for (field, v) in
+            [("real.shift.shot_noise_hz", self.shot_noise_hz), ("real.shift.leak_noise_hz", self.leak_noise_hz)]
+        {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(ConfigError::out_of_range(field, v, ">= 0"));
+            }
+        }
+        Ok(())
+    }
+
+    fn light(&self, i: f32) -> f32 {
+        if self.light_gain == 1.0 && self.light_gamma == 1.0 {
+            return i;
+        }
+        (self.light_gain as f32 * i.powf(self.light_gamma as f32)).clamp(0.0, 1.0)
+    }
+}
+
 /// One event camera flying with one quadrotor (see the module docs).
 #[derive(Clone, Debug)]
 pub struct EventCamera {
     cfg: EventCameraConfig,
+    shift: DomainShift,
+    noise: NoiseModel,
+    seed: u64,
+    windows: u64,
     camera: Camera,
     scene: Scene,
     spec: EventStackSpec,
@@ -147,19 +206,37 @@ impl EventCamera {
         quad: &QuadState<f64>,
         seed: u64,
     ) -> Result<Self, EventError> {
+        Self::shifted(cfg, DomainShift::default(), control_dt_s, forest, quad, seed)
+    }
+
+    /// [`EventCamera::new`] seeing the world through `shift`.
+    pub fn shifted(
+        cfg: &EventCameraConfig,
+        shift: DomainShift,
+        control_dt_s: f64,
+        forest: &Forest,
+        quad: &QuadState<f64>,
+        seed: u64,
+    ) -> Result<Self, EventError> {
         cfg.validate().map_err(|e| EventError::Input(e.to_string()))?;
+        shift.validate().map_err(|e| EventError::Input(e.to_string()))?;
         let camera = cfg.camera();
-        let scene = Scene::new(forest, 4.0, 150.0, seed);
+        let mut scene = Scene::new(forest, 4.0, 150.0, seed);
+        scene.texture_scale = shift.texture_scale;
         let pixels = camera.width * camera.height;
         let mut img = vec![0.0f32; pixels];
         let mut depth = vec![0.0f32; pixels];
         render(&camera, &scene, quad, &mut img, Some(&mut depth));
-        let first: Vec<f32> = img.iter().map(|&i| (LOG_EPS + i).ln()).collect();
+        let first: Vec<f32> = img.iter().map(|&i| (LOG_EPS + shift.light(i)).ln()).collect();
         let spec = cfg.spec(control_dt_s);
         let contrast = pixel_thresholds(pixels, cfg.contrast, cfg.mismatch_sigma, seed)?;
         let band = BandGenerator::new(spec, contrast, &first)?;
         Ok(Self {
             cfg: cfg.clone(),
+            shift,
+            noise: NoiseModel { shot_rate_hz: shift.shot_noise_hz, leak_rate_hz: shift.leak_noise_hz },
+            seed,
+            windows: 0,
             camera,
             scene,
             spec,
@@ -189,9 +266,14 @@ impl EventCamera {
         for (k, pose) in poses.iter().enumerate() {
             let depth = (k == last).then_some(self.depth.as_mut_slice());
             render(&self.camera, &self.scene, pose, &mut self.img, depth);
-            self.log_frames.extend(self.img.iter().map(|&i| (LOG_EPS + i).ln()));
+            let shift = &self.shift;
+            self.log_frames.extend(self.img.iter().map(|&i| (LOG_EPS + shift.light(i)).ln()));
         }
-        self.band.window(&self.log_frames, counts)
+        self.band.window(&self.log_frames, counts)?;
+        self.windows += 1;
+        let noise_seed = self.seed ^ self.windows.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        self.noise.add(&self.spec, noise_seed, counts);
+        Ok(())
     }
 
     /// The three-band camera distance map of the latest frame into `out` (`band_map_len()` values).
@@ -259,6 +341,35 @@ mod tests {
         assert!(hover_events < 20, "{hover_events} events while hovering");
         assert!(moving_events > 200, "{moving_events} events while yawing");
         assert_eq!(cam.spec().width(), 32);
+    }
+
+    #[test]
+    fn a_shifted_camera_sees_the_same_scene_differently_and_adds_noise() {
+        let model = EnvModel::new(SimConfig::default()).unwrap();
+        let scenario = Scenario::training_from_seed(&model, 4);
+        let forest = scenario.forest.clone();
+        let mut env = Env::new(model.clone(), scenario);
+        let (cfg, dt) = (small(), model.quad.control_dt_s);
+        let noisy = DomainShift { texture_scale: 2.0, light_gain: 0.6, shot_noise_hz: 2.0, ..Default::default() };
+        let mut plain = EventCamera::new(&cfg, dt, &forest, env.quad(), 3).unwrap();
+        let mut shifted = EventCamera::shifted(&cfg, noisy, dt, &forest, env.quad(), 3).unwrap();
+        let (mut a, mut b) = (vec![0u16; plain.spec().len()], vec![0u16; plain.spec().len()]);
+        let (mut map_a, mut map_b) = (vec![0.0; cfg.band_map_len()], vec![0.0; cfg.band_map_len()]);
+        let before = *env.quad();
+        let mut substeps = Vec::new();
+        env.step_recording(model.hover_action(), &mut substeps).unwrap();
+        plain.step(&before, &substeps, &mut a).unwrap();
+        shifted.step(&before, &substeps, &mut b).unwrap();
+        plain.band_map(&mut map_a).unwrap();
+        shifted.band_map(&mut map_b).unwrap();
+        assert_eq!(map_a, map_b, "the geometry, hence the distance labels, are the same");
+        assert_ne!(plain.frame(), shifted.frame(), "the textures differ");
+        let total = |c: &[u16]| c.iter().map(|&v| u64::from(v)).sum::<u64>();
+        // Hovering gives (almost) no signal events; 2 Hz shot noise over 96 × 72 px in 20 ms ≈ 276.
+        assert!(total(&a) < 20 && (180..380).contains(&total(&b)), "{} vs {}", total(&a), total(&b));
+        assert!(noisy.validate().is_ok());
+        let bad = DomainShift { light_gamma: 0.0, ..noisy };
+        assert!(bad.validate().unwrap_err().to_string().contains("real.shift.light_gamma"));
     }
 
     #[test]

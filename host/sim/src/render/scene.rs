@@ -38,6 +38,8 @@ pub struct Scene {
     pub tree_height_m: f64,
     /// Seed of the textures.
     pub texture_seed: u64,
+    /// Spatial frequency multiplier of the bark and ground textures (1 = the simulator's own).
+    pub texture_scale: f64,
 }
 
 impl Scene {
@@ -95,6 +97,7 @@ impl Scene {
             max_range_m,
             tree_height_m: forest.ceiling_m(),
             texture_seed,
+            texture_scale: 1.0,
         }
     }
 

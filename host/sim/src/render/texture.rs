@@ -48,19 +48,19 @@ fn fbm(x: f64, y: f64, seed: u64) -> f64 {
 
 /// Intensity in [0, 1] seen along the unit ray `o + t·d` that hit `hit`.
 pub fn shade(scene: &Scene, o: [f64; 3], d: [f64; 3], hit: &Hit) -> f32 {
-    let seed = scene.texture_seed;
+    let (seed, f) = (scene.texture_seed, scene.texture_scale);
     let v = match *hit {
         Hit::Tree { t, index } => {
             let tree = &scene.trees()[index as usize];
             let (px, py, pz) = (o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]);
             let arc_m = pseudo_angle(px - tree.x_m, py - tree.y_m) * core::f64::consts::FRAC_PI_2 * tree.radius_m;
             let base = 0.2 + 0.25 * hash(i64::from(index), 7, seed);
-            let bark = fbm(arc_m * 8.0, pz * 1.2, seed ^ 0xB4);
+            let bark = fbm(arc_m * 8.0 * f, pz * 1.2 * f, seed ^ 0xB4);
             base * (0.55 + 0.9 * bark)
         }
         Hit::Ground { t } => {
             let (px, py) = (o[0] + t * d[0], o[1] + t * d[1]);
-            0.12 + 0.3 * fbm(px * 0.7, py * 0.7, seed ^ 0x6D)
+            0.12 + 0.3 * fbm(px * 0.7 * f, py * 0.7 * f, seed ^ 0x6D)
         }
         Hit::Sky => {
             let up = d[2].max(0.0);
