@@ -183,9 +183,9 @@ fn real_set(cfg: &PipelineConfig, run_dir: &Path, teacher: &Path) -> Result<(Opt
             let (dir, wall) = crate::dataset_cmd::synthetic_real_stage(cfg, run_dir, teacher, s)?;
             Ok((Some(real::load_synthetic(&dir)?), wall))
         }
-        RealConfig::M3ed { files } => {
+        RealConfig::M3ed { files, max_windows } => {
             let model = EnvModel::new(cfg.sim.clone())?;
-            let seqs = real::load_m3ed(files, &cfg.sim.camera, model.quad.control_dt_s)
+            let seqs = real::load_m3ed(files, &cfg.sim.camera, model.quad.control_dt_s, *max_windows)
                 .context("loading the M3ED recordings of [real]")?;
             Ok((Some(seqs), 0.0))
         }

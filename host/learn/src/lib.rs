@@ -12,6 +12,8 @@ pub mod dataset;
 pub mod error;
 pub mod eval;
 pub mod event_pilot;
+#[cfg(feature = "hdf5")]
+pub mod m3ed;
 pub mod mlp;
 pub mod normalize;
 pub mod offline;

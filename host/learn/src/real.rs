@@ -72,7 +72,14 @@ pub enum RealConfig {
     M3ed {
         /// `*_data.h5` files; each needs its `*_depth_gt.h5` beside it.
         files: Vec<PathBuf>,
+        /// Control windows read per file, from its start.
+        #[serde(default = "default_m3ed_windows")]
+        max_windows: usize,
     },
+}
+
+fn default_m3ed_windows() -> usize {
+    3000
 }
 
 impl Default for RealConfig {
@@ -108,7 +115,7 @@ impl RealConfig {
                 }
                 Ok(())
             }
-            Self::M3ed { files } if files.is_empty() => Err(LearnError::Hyper {
+            Self::M3ed { files, .. } if files.is_empty() => Err(LearnError::Hyper {
                 field: "real.files",
                 value: "[]".into(),
                 allowed: "at least one M3ED `*_data.h5` file",
@@ -132,15 +139,30 @@ pub fn load_synthetic(dir: &Path) -> Result<EventSequences, LearnError> {
     EventSequences::from_dataset(&ds, &(0..ds.manifest.shards.len()).collect::<Vec<_>>(), false)
 }
 
-/// M3ED recordings as event sequences. This build has no HDF5 reader yet, so it returns an error
-/// saying so (the `hdf5` feature will add one).
+/// M3ED recordings as event sequences (one episode per file, at most `max_windows` rows each); see
+/// [`crate::m3ed`].
+#[cfg(feature = "hdf5")]
+pub fn load_m3ed(
+    files: &[PathBuf],
+    camera: &EventCameraConfig,
+    control_dt_s: f64,
+    max_windows: usize,
+) -> Result<EventSequences, LearnError> {
+    crate::m3ed::load(files, camera, control_dt_s, max_windows)
+}
+
+/// Without the `hdf5` feature there is no HDF5 reader: an error that says how to get one.
+#[cfg(not(feature = "hdf5"))]
 pub fn load_m3ed(
     files: &[PathBuf],
     _camera: &EventCameraConfig,
     _control_dt_s: f64,
+    _max_windows: usize,
 ) -> Result<EventSequences, LearnError> {
     Err(LearnError::Data {
         path: files.first().cloned().unwrap_or_default(),
-        why: "this build has no HDF5 reader; use `[real] source = \"synthetic\"`".into(),
+        why: "this evpilot was built without the `hdf5` feature: rebuild with `cargo build --release -p evpilot \
+              --features hdf5` (needs libhdf5-dev), or use `[real] source = \"synthetic\"`"
+            .into(),
     })
 }
