@@ -166,3 +166,26 @@ pub fn load_m3ed(
             .into(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_sources_parse_and_bad_fields_are_named() {
+        let m3ed: RealConfig = toml::from_str("source = \"m3ed\"\nfiles = [\"a_data.h5\"]\n").unwrap();
+        assert_eq!(m3ed, RealConfig::M3ed { files: vec!["a_data.h5".into()], max_windows: 3000 });
+        let synthetic: RealConfig = toml::from_str("source = \"synthetic\"\ncontrast = 0.4\n").unwrap();
+        let RealConfig::Synthetic(s) = &synthetic else { panic!("{synthetic:?}") };
+        assert_eq!((s.contrast, s.tilt_up_deg), (0.4, 10.0), "unset fields keep the stand-in defaults");
+        assert!(toml::from_str::<RealConfig>("source = \"synthetic\"\ncontrst = 0.4\n").is_err());
+        let empty = RealConfig::M3ed { files: vec![], max_windows: 1 };
+        assert!(empty.validate().unwrap_err().to_string().contains("real.files"));
+        let camera = s.camera(&EventCameraConfig::default());
+        assert_eq!(
+            (camera.width_px, camera.tilt_up_deg, camera.contrast),
+            (640, 10.0, 0.4),
+            "same sensor, other optics"
+        );
+    }
+}
