@@ -58,16 +58,23 @@ impl LogRow {
 
 /// Appends rows to a CSV log, creating it with its header.
 pub fn append(path: &Path, rows: &[LogRow]) -> Result<(), LearnError> {
+    let mut f = open_log(path, CSV_HEADER)?;
+    rows.iter().try_for_each(|r| log_line(&mut f, path, &r.csv()))
+}
+
+/// Opens a CSV log for appending, writing `header` first when the file is new or empty.
+pub fn open_log(path: &Path, header: &str) -> Result<std::fs::File, LearnError> {
     let io = |source| LearnError::Io { path: path.to_path_buf(), source };
-    let new = !path.exists();
     let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(io)?;
-    if new {
-        writeln!(f, "{CSV_HEADER}").map_err(io)?;
+    if f.metadata().map_err(io)?.len() == 0 {
+        writeln!(f, "{header}").map_err(io)?;
     }
-    for r in rows {
-        writeln!(f, "{}", r.csv()).map_err(io)?;
-    }
-    f.flush().map_err(io)
+    Ok(f)
+}
+
+/// Appends one line to a log opened with [`open_log`] (`path` names it in errors).
+pub fn log_line(f: &mut std::fs::File, path: &Path, line: &str) -> Result<(), LearnError> {
+    writeln!(f, "{line}").map_err(|source| LearnError::Io { path: path.to_path_buf(), source })
 }
 
 /// Keeps the header and the rows with `update < keep_below` (for resuming from an older checkpoint).

@@ -219,26 +219,37 @@ fn encode(shard: &Shard, shapes: &Shapes) -> Result<Vec<u8>, String> {
     Ok(cursor.into_inner())
 }
 
+type Npz<'a> = zip::ZipArchive<std::io::Cursor<&'a [u8]>>;
+
+/// Reads member `name` of an `.npz`, checking that its shape is `[n, row…]`; returns `n` and the data.
+fn member<T: npyz::Deserialize>(zip: &mut Npz<'_>, name: &str, row: &[u64]) -> Result<(u64, Vec<T>), String> {
+    let mut raw = Vec::new();
+    zip.by_name(&format!("{name}.npy"))
+        .map_err(|e| format!("{name}: {e}"))?
+        .read_to_end(&mut raw)
+        .map_err(|e| e.to_string())?;
+    let npy = npyz::NpyFile::new(&raw[..]).map_err(|e| format!("{name}: {e}"))?;
+    let shape = npy.shape().to_vec();
+    if shape.len() != row.len() + 1 || shape[1..] != *row {
+        return Err(format!("{name}: shape {shape:?}, expected [n, {row:?}]"));
+    }
+    Ok((shape[0], npy.into_vec::<T>().map_err(|e| format!("{name}: {e}"))?))
+}
+
+/// Decodes only the observation and teacher-action members of `.npz` bytes.
+fn decode_labels(bytes: &[u8], shapes: &Shapes) -> Result<(Vec<f32>, Vec<f32>), String> {
+    let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(|e| e.to_string())?;
+    let (n_obs, obs) = member::<f32>(&mut zip, "obs", &[shapes.obs_dim as u64])?;
+    let (n_act, action) = member::<f32>(&mut zip, "action", &[4])?;
+    if n_obs != n_act {
+        return Err(format!("obs has {n_obs} rows, action {n_act}"));
+    }
+    Ok((obs, action))
+}
+
 /// Decodes `.npz` bytes, checking every member's shape against `shapes`.
 fn decode(bytes: &[u8], shapes: &Shapes) -> Result<Shard, String> {
     let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes)).map_err(|e| e.to_string())?;
-    fn member<T: npyz::Deserialize>(
-        zip: &mut zip::ZipArchive<std::io::Cursor<&[u8]>>,
-        name: &str,
-        row: &[u64],
-    ) -> Result<(u64, Vec<T>), String> {
-        let mut raw = Vec::new();
-        zip.by_name(&format!("{name}.npy"))
-            .map_err(|e| format!("{name}: {e}"))?
-            .read_to_end(&mut raw)
-            .map_err(|e| e.to_string())?;
-        let npy = npyz::NpyFile::new(&raw[..]).map_err(|e| format!("{name}: {e}"))?;
-        let shape = npy.shape().to_vec();
-        if shape.len() != row.len() + 1 || shape[1..] != *row {
-            return Err(format!("{name}: shape {shape:?}, expected [n, {row:?}]"));
-        }
-        Ok((shape[0], npy.into_vec::<T>().map_err(|e| format!("{name}: {e}"))?))
-    }
     let [h, w, c] = shapes.events_hwc.map(|v| v as u64);
     let (n, events) = member::<u16>(&mut zip, "events", &[h, w, c])?;
     let parts = (
@@ -283,6 +294,33 @@ impl Dataset {
 
     /// Reads shard `i` of the manifest, checking its size, CRC-32 and shapes.
     pub fn shard(&self, i: usize) -> Result<Shard, LearnError> {
+        let (path, bytes) = self.checked_bytes(i)?;
+        let entry = &self.manifest.shards[i];
+        let shard =
+            decode(&bytes, &self.manifest.shapes).map_err(|why| corrupt(&path, format!("corrupted shard: {why}")))?;
+        if shard.len() != entry.steps {
+            return Err(corrupt(&path, format!("{} rows, the manifest says {}", shard.len(), entry.steps)));
+        }
+        Ok(shard)
+    }
+
+    /// The teacher observations and actions of shard `i` (`steps × obs_dim`, `steps × 4`), without
+    /// decompressing its event stacks.
+    pub fn labels(&self, i: usize) -> Result<(Vec<f32>, Vec<f32>), LearnError> {
+        let (path, bytes) = self.checked_bytes(i)?;
+        let (obs, action) = decode_labels(&bytes, &self.manifest.shapes)
+            .map_err(|why| corrupt(&path, format!("corrupted shard: {why}")))?;
+        if action.len() != 4 * self.manifest.shards[i].steps {
+            return Err(corrupt(
+                &path,
+                format!("{} rows, the manifest says {}", action.len() / 4, self.manifest.shards[i].steps),
+            ));
+        }
+        Ok((obs, action))
+    }
+
+    /// The bytes of shard `i` after checking its size and CRC-32 against the manifest.
+    fn checked_bytes(&self, i: usize) -> Result<(PathBuf, Vec<u8>), LearnError> {
         let entry = &self.manifest.shards[i];
         let path = self.dir.join(&entry.file);
         let bytes = std::fs::read(&path).map_err(|source| LearnError::Io { path: path.clone(), source })?;
@@ -298,12 +336,7 @@ impl Dataset {
                 ),
             ));
         }
-        let shard =
-            decode(&bytes, &self.manifest.shapes).map_err(|why| corrupt(&path, format!("corrupted shard: {why}")))?;
-        if shard.len() != entry.steps {
-            return Err(corrupt(&path, format!("{} rows, the manifest says {}", shard.len(), entry.steps)));
-        }
-        Ok(shard)
+        Ok((path, bytes))
     }
 }
 
@@ -530,6 +563,7 @@ pub(crate) mod tests {
             assert_eq!(read.events.len(), e.steps * 12 * 16 * 2);
             assert_eq!(read.step[0], 0);
             assert!(read.events[..12 * 16 * 2].iter().all(|&c| c == 0), "no events before the first window");
+            assert_eq!(ds.labels(i).unwrap(), (read.obs.clone(), read.action.clone()), "labels alone");
         }
         std::fs::remove_dir_all(dir).unwrap();
     }

@@ -17,6 +17,7 @@ pub mod m3ed;
 pub mod mlp;
 pub mod normalize;
 pub mod offline;
+pub mod online;
 pub mod ppo;
 pub mod real;
 pub mod sequences;

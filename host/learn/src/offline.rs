@@ -590,16 +590,7 @@ pub fn train(
         c.metadata.insert("wall_s".into(), wall_s.to_string());
         c.save(&files.last)
     };
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&files.log)
-        .map_err(|source| LearnError::Io { path: files.log.clone(), source })?;
-    let io = |source| LearnError::Io { path: files.log.clone(), source };
-    if log.metadata().map_err(io)?.len() == 0 {
-        use std::io::Write as _;
-        writeln!(log, "{CSV_HEADER}").map_err(io)?;
-    }
+    let mut log = crate::curve::open_log(&files.log, CSV_HEADER)?;
     for it in start..cfg.iterations {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(it as u64);
@@ -620,10 +611,7 @@ pub fn train(
             .then(|| holdout_metrics(&student, &data.hold, cfg.eval_lanes))
             .transpose()?;
         let row = OfflineRow { iteration: it, lr, losses, wall_s: wall(&t0), holdout };
-        {
-            use std::io::Write as _;
-            writeln!(log, "{}", row.csv()).map_err(io)?;
-        }
+        crate::curve::log_line(&mut log, &files.log, &row.csv())?;
         on_iteration(&row);
         if done % cfg.checkpoint_every == 0 || last {
             save(&student, &opts, done, row.wall_s)?;

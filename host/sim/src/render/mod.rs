@@ -11,11 +11,21 @@ pub mod distance_bands;
 pub mod scene;
 pub mod texture;
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use rayon::prelude::*;
 
 use crate::dynamics::QuadState;
 use camera::Camera;
 use scene::{Hit, Scene};
+
+/// Frames rendered by this process so far (all threads), so a stage can prove it rendered none.
+static FRAMES_RENDERED: AtomicU64 = AtomicU64::new(0);
+
+/// Frames [`render`] has produced in this process.
+pub fn frames_rendered() -> u64 {
+    FRAMES_RENDERED.load(Ordering::Relaxed)
+}
 
 /// Renders `quad`'s camera view of `scene` into `intensity` (row-major, `width × height`, values in
 /// [0, 1]) and, when given, the depth along each ray (m; `f32::INFINITY` for sky) into `depth_m`.
@@ -26,6 +36,7 @@ pub fn render(
     intensity: &mut [f32],
     depth_m: Option<&mut [f32]>,
 ) {
+    FRAMES_RENDERED.fetch_add(1, Ordering::Relaxed);
     let (origin, rot) = camera.pose(quad);
     let w = camera.width;
     let rows = intensity.par_chunks_mut(w).enumerate();

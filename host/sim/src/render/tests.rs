@@ -42,7 +42,9 @@ fn ground_below_and_sky_above_and_textures_vary() {
     assert_eq!(scene.cast(o, [0.6, 0.0, 0.8]), Hit::Sky);
     let cam = Camera::new(64, 48, 90.0, 0.0, [0.0; 3]);
     let mut img = vec![0.0f32; 64 * 48];
+    let frames = super::frames_rendered();
     render(&cam, &scene, &pose(50.0, 50.0, 2.0, 0.3), &mut img, None);
+    assert!(super::frames_rendered() > frames, "the frame counter counts");
     let (top, bottom) = (&img[..64 * 20], &img[64 * 28..]);
     let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
     assert!(mean(top) > mean(bottom), "sky brighter than ground");
