@@ -9,6 +9,7 @@ mod bench_render;
 mod dataset_cmd;
 mod events_cmd;
 mod offline_cmd;
+mod online_cmd;
 mod pipeline;
 mod render_cmd;
 mod run;
@@ -55,6 +56,9 @@ enum Command {
     /// Train the event student, approximate student and auxiliary decoders offline on the run's
     /// dataset (and real-world set) into `runs/<name>/offline/`, precompute h_S, evaluate the BC student.
     Offline(offline_cmd::OfflineArgs),
+    /// Fine-tune the offline student's shared decoder online through the approximate student (no
+    /// event rendering) into `runs/<name>/online/`; evaluate it with online rendering.
+    Online(online_cmd::OnlineArgs),
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
@@ -106,6 +110,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Teacher(args) => teacher_cmd::run(&args),
         Command::Dataset(args) => dataset_cmd::run(&args),
         Command::Offline(args) => offline_cmd::run(&args),
+        Command::Online(args) => online_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::DatasetConfig;
 use evpilot_learn::offline::OfflineConfig;
+use evpilot_learn::online::OnlineConfig;
 use evpilot_learn::real::RealConfig;
 use evpilot_learn::student::StudentConfig;
 use evpilot_learn::teacher_train::TeacherConfig;
@@ -39,6 +40,9 @@ pub struct PipelineConfig {
     /// Offline training section.
     #[serde(default)]
     pub offline: OfflineConfig,
+    /// Online approximate imitation learning section.
+    #[serde(default)]
+    pub online: OnlineConfig,
 }
 
 impl PipelineConfig {
@@ -55,6 +59,7 @@ impl PipelineConfig {
         cfg.student.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.real.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.offline.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.online.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -148,6 +153,23 @@ impl StageDeps {
         "real",
         "student",
         "offline",
+    ]);
+    /// Online fine-tuning: everything offline training depends on, and the online section.
+    pub const ONLINE: Self = Self(&[
+        "seed",
+        "sim.quad",
+        "sim.dynamics",
+        "sim.world",
+        "sim.sensor",
+        "sim.task",
+        "sim.reward",
+        "sim.camera",
+        "teacher",
+        "dataset",
+        "real",
+        "student",
+        "offline",
+        "online",
     ]);
 }
 

@@ -7,8 +7,9 @@
 //! controller flying through MSP bytes and the simulated Betaflight-style flight controller of
 //! `evpilot-hil`; then `dataset`, the offline event dataset rendered with the teacher, and `offline`,
 //! offline training of the students (with the `real` stand-in or M3ED) and the BC event student
-//! flying the test forests with online rendering. The later stages (online, export, sil with the
-//! blob) are added by their issues.
+//! flying the test forests with online rendering; and `online`, the approximate-IL fine-tuning in the
+//! state-only simulator (no rendering), its student flown with online rendering. The later stages
+//! (baselines, export, sil with the blob) are added by their issues.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -25,6 +26,7 @@ use evpilot_sim::{EnvModel, Policy, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::offline_cmd::OfflineSummary;
+use crate::online_cmd::OnlineSummary;
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
 use crate::teacher_cmd::teacher_stage;
 
@@ -60,10 +62,14 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     let (_, offline) = crate::offline_cmd::offline_stage(&cfg, &run_dir, use_real, true, force)?;
     let plots = if use_real { "offline/eval" } else { "offline-no-real/eval" };
     methods.push(Method { stage: "offline", plots, report: offline.eval.clone(), wall_s: offline.eval_wall_s });
+    let align = cfg.online.offline_align;
+    let (_, online) = crate::online_cmd::online_stage(&cfg, &run_dir, align, true, force)?;
+    let plots = if align { "online/eval" } else { "online-no-align/eval" };
+    methods.push(Method { stage: "online", plots, report: online.eval.clone(), wall_s: online.eval_wall_s });
     let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
         .ok()
         .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
-    let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &offline);
+    let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &offline, &online);
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
     println!("{report}");
@@ -146,6 +152,7 @@ fn report(
     teacher_train_s: Option<f64>,
     dataset: (&evpilot_learn::dataset::Dataset, f64),
     offline: &OfflineSummary,
+    online: &OnlineSummary,
 ) -> String {
     let mut r = String::new();
     let _ = writeln!(r, "# evpilot run `{}`\n\nConfig hash `{hash}`, seed {}.\n", cfg.name, cfg.seed);
@@ -191,8 +198,8 @@ fn report(
         let _ = writeln!(r, "| teacher (PPO training, from `teacher/log.csv`; curve: `teacher/curve.svg`) | {t:.1} |");
     }
     for m in methods.iter().filter(|m| m.stage != "teacher") {
-        let online = if m.stage == "offline" { ", events rendered online" } else { "" };
-        let _ = writeln!(r, "| {} (evaluation{online}) | {:.2} |", m.stage, m.wall_s);
+        let rendering = if matches!(m.stage, "offline" | "online") { ", events rendered online" } else { "" };
+        let _ = writeln!(r, "| {} (evaluation{rendering}) | {:.2} |", m.stage, m.wall_s);
     }
     let (ds, ds_s) = dataset;
     let _ = writeln!(r, "| dataset (teacher rollouts + event rendering) | {ds_s:.1} |");
@@ -202,6 +209,11 @@ fn report(
     }
     let _ = writeln!(r, "| offline training (curve: `offline/curve.svg`) | {:.1} |", o.train_wall_s);
     let _ = writeln!(r, "| h_S precomputation | {:.1} |", o.features_wall_s);
+    let _ = writeln!(
+        r,
+        "| online approximate IL ({} env steps, {} frames rendered; curve: `online/curve.svg`) | {:.1} |",
+        online.env_steps, online.frames_rendered, online.train_wall_s
+    );
     let m = &ds.manifest;
     let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
     let [h, w, c] = m.shapes.events_hwc;

@@ -198,6 +198,11 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     )
     .unwrap();
     table.insert("offline".into(), offline.into());
+    let online: toml::Table = toml::from_str(
+        "rounds = 2\nn_envs = 2\nrollout_steps = 5\nupdates_per_round = 2\nbatch_size = 4\nalign_batch = 4\n",
+    )
+    .unwrap();
+    table.insert("online".into(), online.into());
     let path = dir.join(format!("tiny{updates}.toml"));
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     path
@@ -214,7 +219,9 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("| PPO state teacher |"), "{report}");
     assert!(report.contains("| scripted hover-and-go (reference"), "{report}");
     assert!(report.contains("via MSP + simulated FC"), "{report}");
-    assert_eq!(report.matches("| 19 | 0.05 |").count(), 4, "per-forest rows for the four evaluations");
+    assert_eq!(report.matches("| 19 | 0.05 |").count(), 5, "per-forest rows for the five evaluations");
+    assert!(report.contains("| Approx IL (offline + online through F̂_S, no rendering) |"), "{report}");
+    assert!(report.contains("0 frames rendered"), "{report}");
     assert!(report.contains("| BC event student (offline) |"), "{report}");
     assert!(report.contains("Action MSE event–teacher") && report.contains("synthetic shifted-domain"), "{report}");
     for f in ["student.safetensors", "features.safetensors", "log.csv", "curve.svg", "eval/eval.json", "summary.json"] {
@@ -231,7 +238,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 5);
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 6);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
     // The event student flies given forests with `evpilot eval`, rendering events online.
     let student = d.join("runs/tiny/offline/student.safetensors");

@@ -1,0 +1,173 @@
+//! `evpilot online`: online approximate imitation learning from the run's offline student, in the
+//! state-only simulator (no event rendered: checked with the renderer's frame counter), then the
+//! fine-tuned event student flown on the 20 test forests with online rendering. Output in
+//! `runs/<name>/online/` (`online-no-align/` with `--no-offline-align`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use evpilot_learn::dataset::Dataset;
+use evpilot_learn::eval::{self, EvalReport};
+use evpilot_learn::event_pilot::evaluate_student;
+use evpilot_learn::offline::OfflineFiles;
+use evpilot_learn::online::{self, AlignSet, OnlineFiles};
+use evpilot_learn::teacher::TeacherPolicy;
+use evpilot_sim::EnvModel;
+use evpilot_sim::render::frames_rendered;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
+
+/// Arguments of `evpilot online`.
+#[derive(Debug, clap::Args)]
+pub struct OnlineArgs {
+    /// Run config (TOML), e.g. `configs/quick.toml`.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Directory that holds run directories.
+    #[arg(long, default_value = "runs")]
+    pub runs_dir: PathBuf,
+    /// Without the offline alignment update (the paper's ablation), into `online-no-align/`.
+    #[arg(long)]
+    pub no_offline_align: bool,
+    /// Continue from the last checkpoint of an interrupted run instead of starting over.
+    #[arg(long)]
+    pub resume: bool,
+    /// Train again even when a student exists for the same config hash.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// What the online stage produced (`summary.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OnlineSummary {
+    /// Whether the offline alignment update ran.
+    pub offline_align: bool,
+    /// Online training, s.
+    pub train_wall_s: f64,
+    /// Environment steps flown online.
+    pub env_steps: u64,
+    /// Frames the renderer produced during online training (0 by design).
+    pub frames_rendered: u64,
+    /// Closed-loop evaluation, s.
+    pub eval_wall_s: f64,
+    /// The fine-tuned event student on the test forests (events rendered online).
+    pub eval: EvalReport,
+}
+
+/// Runs `evpilot online`.
+pub fn run(args: &OnlineArgs) -> Result<()> {
+    let cfg = PipelineConfig::load(&args.config)?;
+    let run_dir = args.runs_dir.join(&cfg.name);
+    let align = cfg.online.offline_align && !args.no_offline_align;
+    let (dir, s) = online_stage(&cfg, &run_dir, align, args.resume, args.force)?;
+    println!("online: {} env steps in {:.1} s, {} frames rendered", s.env_steps, s.train_wall_s, s.frames_rendered);
+    for d in &s.eval.per_density {
+        println!(
+            "{}, δ = {}: success {:.2} ({} runs), mean velocity {:.2} m/s",
+            s.eval.policy, d.density_per_m2, d.success_rate, d.runs, d.mean_velocity_mps
+        );
+    }
+    println!("student: {}", OnlineFiles::in_dir(&dir).student.display());
+    Ok(())
+}
+
+/// Fine-tunes and evaluates unless done for the config hash; returns the stage directory and summary.
+pub fn online_stage(
+    cfg: &PipelineConfig,
+    run_dir: &Path,
+    align: bool,
+    resume: bool,
+    force: bool,
+) -> Result<(PathBuf, OnlineSummary)> {
+    let name = if align { "online" } else { "online-no-align" };
+    let hash = cfg.stage_hash(StageDeps::ONLINE)?;
+    let stage = Stage::new(run_dir, name, &hash);
+    let summary_path = stage.dir.join("summary.json");
+    if stage.is_done() && !force {
+        tracing::info!("stage {name}: output exists for config {hash}, skipped");
+        let text =
+            std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
+        return Ok((stage.dir, serde_json::from_str(&text).context("parsing the online summary")?));
+    }
+    let offline_name = crate::offline_cmd::stage_name(cfg.offline.use_real);
+    let offline = Stage::new(run_dir, offline_name, &cfg.stage_hash(StageDeps::OFFLINE)?);
+    if !offline.is_done() {
+        anyhow::bail!(
+            "no finished offline stage in {} (run `evpilot offline --config …` first)",
+            offline.dir.display()
+        );
+    }
+    let off = OfflineFiles::in_dir(&offline.dir);
+    let model = EnvModel::new(cfg.sim.clone())?;
+    let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
+    let teacher = TeacherPolicy::load(&teacher_path)
+        .with_context(|| format!("loading the teacher {}", teacher_path.display()))?;
+    let align_set = if align {
+        let ds = Dataset::open(&run_dir.join("dataset"))?;
+        Some(AlignSet::load(&ds, &off.features).context("loading the offline rows and their h_S")?)
+    } else {
+        None
+    };
+    let mut online = cfg.online.clone();
+    online.offline_align = align;
+    let bar = ProgressBar::new(online.rounds as u64).with_style(
+        ProgressStyle::with_template(&format!(
+            "{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let frames_before = frames_rendered();
+    let out = online::train(
+        &model,
+        &teacher,
+        &off.student,
+        align_set.as_ref(),
+        &online,
+        cfg.seed,
+        &stage.dir,
+        resume,
+        &mut |r| {
+            bar.set_position(r.round as u64 + 1);
+            bar.set_message(format!(
+                "share {:.2} action MSE {:.4} success {:.2}",
+                r.share, r.action_mse, r.success_rate
+            ));
+        },
+    )
+    .context("online training")?;
+    bar.finish();
+    let frames = frames_rendered() - frames_before;
+    if frames != 0 {
+        anyhow::bail!("the online stage rendered {frames} frames; it must render none");
+    }
+    let cases = eval::paper_cases();
+    let bar = ProgressBar::new(cases.len() as u64).with_style(
+        ProgressStyle::with_template("student eval {bar:30} {pos}/{len} forests [{elapsed}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let t0 = Instant::now();
+    let label = if align {
+        "Approx IL (offline + online through F̂_S, no rendering)"
+    } else {
+        "Approx IL w/o offline alignment"
+    };
+    let eval_dir = stage.dir.join("eval");
+    let files = OnlineFiles::in_dir(&stage.dir);
+    let report = evaluate_student(&model, label, &cases, &files.student, Some(&eval_dir), &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    report.write(&eval_dir)?;
+    let summary = OnlineSummary {
+        offline_align: align,
+        train_wall_s: out.wall_s,
+        env_steps: out.env_steps,
+        frames_rendered: frames,
+        eval_wall_s: t0.elapsed().as_secs_f64(),
+        eval: report,
+    };
+    write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    stage.mark_done()?;
+    Ok((stage.dir, summary))
+}
