@@ -224,3 +224,28 @@ pub fn pick_scenario(model: &EnvModel, test_forest: Option<usize>, seed: u64) ->
         None => (Scenario::training_from_seed(model, seed), format!("seed{seed}")),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_presets_load_and_stage_hashes_depend_only_on_their_sections() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let quick = PipelineConfig::load(&root.join("quick.toml")).unwrap();
+        let paper = PipelineConfig::load(&root.join("paper.toml")).unwrap();
+        assert_eq!((paper.dataset.steps_per_env, paper.offline.iterations), (40_000, 20_000));
+        let mut changed = quick.clone();
+        changed.online.rounds += 1;
+        let h = |c: &PipelineConfig, d| c.stage_hash(d).unwrap();
+        assert_eq!(
+            h(&quick, StageDeps::OFFLINE),
+            h(&changed, StageDeps::OFFLINE),
+            "online settings leave offline alone"
+        );
+        assert_ne!(h(&quick, StageDeps::ONLINE), h(&changed, StageDeps::ONLINE));
+        changed.offline.iterations += 1;
+        assert_ne!(h(&quick, StageDeps::OFFLINE), h(&changed, StageDeps::OFFLINE));
+        assert_eq!(h(&quick, StageDeps::DATASET), h(&changed, StageDeps::DATASET));
+    }
+}
