@@ -8,6 +8,7 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod curve;
+pub mod dagger;
 pub mod dataset;
 pub mod error;
 pub mod eval;

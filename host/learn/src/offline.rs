@@ -359,8 +359,10 @@ fn real_update(
     Ok(loss.double_value(&[]))
 }
 
-/// One simulated update (F_S + A + D_o + F̂_S); returns (bc, aux_sim, feature, approx_action, grad norm).
-fn sim_update(
+/// One simulated update (F_S + A + D_o + F̂_S) on `cfg.batch_sequences` windows of `sim`; returns (bc,
+/// aux_sim, feature, approx_action, grad norm). Terms with weight 0 are not computed (reported as 0),
+/// so rows without distance maps can train behaviour cloning alone.
+pub(crate) fn sim_update(
     student: &Student,
     opt: &mut Adam,
     sim: &EventSequences,
@@ -375,6 +377,8 @@ fn sim_update(
     let starts = sim.window_starts(cfg.window(), cfg.batch_sequences, rng)?;
     let dev = student.nets.vs.device();
     let nets = &student.nets;
+    let w = &cfg.weights;
+    let (with_aux, with_approx) = (w.aux_sim > 0.0, w.feature > 0.0 || w.approx_action > 0.0);
     let mut state = burn_in(student, sim, &starts, cfg.burn_in_steps);
     let zero = || Tensor::zeros([], (Kind::Float, dev));
     let (mut bc, mut aux, mut feat, mut act) = (zero(), zero(), zero(), zero());
@@ -383,18 +387,21 @@ fn sim_update(
         let x = sim.event_batch(&rows, student.cfg.event_clip, dev);
         let obs = student.obs_tensor(gather_vec(&labels.obs, labels.obs_dim, &rows));
         let teacher = gather(&labels.action, 4, &rows, dev);
-        let dmap = gather(&labels.distance_map, labels.distance_bins, &rows, dev) / student.scales.distance_m;
         let h = nets.encoder.forward_t(&x, &mut state, true);
         let a = nets.decoder.forward(&h, &obs);
         bc += mse(&a, &teacher);
-        aux += mse(&nets.aux_sim.forward(&h), &dmap);
-        let h_approx = nets.approx.forward(&obs);
-        feat += (&h_approx - h.detach()).abs().mean(Kind::Float);
-        act += mse(&nets.decoder.forward(&h_approx, &obs), &a.detach());
+        if with_aux {
+            let dmap = gather(&labels.distance_map, labels.distance_bins, &rows, dev) / student.scales.distance_m;
+            aux += mse(&nets.aux_sim.forward(&h), &dmap);
+        }
+        if with_approx {
+            let h_approx = nets.approx.forward(&obs);
+            feat += (&h_approx - h.detach()).abs().mean(Kind::Float);
+            act += mse(&nets.decoder.forward(&h_approx, &obs), &a.detach());
+        }
     }
     let n = cfg.bptt_steps as f64;
     let (bc, aux, feat, act) = (bc / n, aux / n, feat / n, act / n);
-    let w = &cfg.weights;
     let total = &bc * w.bc + &aux * w.aux_sim + &feat * w.feature + &act * w.approx_action;
     opt.zero_grad();
     total.backward();

@@ -232,7 +232,8 @@ pub const CSV_HEADER: &str =
     "round,share,action_mse,action_mse_ema,online_loss,align_loss,episodes,success_rate,crash_rate,env_steps,wall_s";
 
 impl RoundRow {
-    fn csv(&self) -> String {
+    /// The `log.csv` line (no newline).
+    pub(crate) fn csv(&self) -> String {
         format!(
             "{},{:.4},{:.6},{:.6},{:.6},{:.6},{},{:.4},{:.4},{},{:.2}",
             self.round,

@@ -85,7 +85,7 @@ impl EventSequences {
 
     /// Rows.
     pub fn rows(&self) -> usize {
-        self.band_map.len() / self.band_len.max(1)
+        self.events.len() / self.stack_len().max(1)
     }
 
     /// Values per event stack.
