@@ -6,6 +6,7 @@ mod bench;
 mod bench_events;
 mod bench_ppo;
 mod bench_render;
+mod dagger_cmd;
 mod dataset_cmd;
 mod events_cmd;
 mod offline_cmd;
@@ -59,6 +60,9 @@ enum Command {
     /// Fine-tune the offline student's shared decoder online through the approximate student (no
     /// event rendering) into `runs/<name>/online/`; evaluate it with online rendering.
     Online(online_cmd::OnlineArgs),
+    /// The DAgger (`--from scratch`) or BC+DAgger (`--from offline`) baseline with online event
+    /// rendering, on the `[online]` budget; evaluated with online rendering.
+    Dagger(dagger_cmd::DaggerArgs),
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
@@ -111,6 +115,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Dataset(args) => dataset_cmd::run(&args),
         Command::Offline(args) => offline_cmd::run(&args),
         Command::Online(args) => online_cmd::run(&args),
+        Command::Dagger(args) => dagger_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),

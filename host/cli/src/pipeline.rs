@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use evpilot_learn::dagger::DaggerConfig;
 use evpilot_learn::dataset::DatasetConfig;
 use evpilot_learn::offline::OfflineConfig;
 use evpilot_learn::online::OnlineConfig;
@@ -40,9 +41,12 @@ pub struct PipelineConfig {
     /// Offline training section.
     #[serde(default)]
     pub offline: OfflineConfig,
-    /// Online approximate imitation learning section.
+    /// Online approximate imitation learning section (also the budget of the DAgger baselines).
     #[serde(default)]
     pub online: OnlineConfig,
+    /// How the DAgger baselines train their event student.
+    #[serde(default)]
+    pub dagger: DaggerConfig,
 }
 
 impl PipelineConfig {
@@ -60,6 +64,7 @@ impl PipelineConfig {
         cfg.real.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.offline.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.online.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.dagger.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -170,6 +175,24 @@ impl StageDeps {
         "student",
         "offline",
         "online",
+    ]);
+    /// The DAgger baselines: the online stage's inputs and the dagger section.
+    pub const DAGGER: Self = Self(&[
+        "seed",
+        "sim.quad",
+        "sim.dynamics",
+        "sim.world",
+        "sim.sensor",
+        "sim.task",
+        "sim.reward",
+        "sim.camera",
+        "teacher",
+        "dataset",
+        "real",
+        "student",
+        "offline",
+        "online",
+        "dagger",
     ]);
 }
 

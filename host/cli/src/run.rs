@@ -25,6 +25,7 @@ use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
 use evpilot_sim::{EnvModel, Policy, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::dagger_cmd::{DaggerStart, DaggerSummary};
 use crate::offline_cmd::OfflineSummary;
 use crate::online_cmd::OnlineSummary;
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
@@ -66,10 +67,22 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     let (_, online) = crate::online_cmd::online_stage(&cfg, &run_dir, align, true, force)?;
     let plots = if align { "online/eval" } else { "online-no-align/eval" };
     methods.push(Method { stage: "online", plots, report: online.eval.clone(), wall_s: online.eval_wall_s });
+    let mut baselines = Vec::new();
+    for from in [DaggerStart::Offline, DaggerStart::Scratch] {
+        let (_, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, force)?;
+        methods.push(Method {
+            stage: from.stage(),
+            plots: from.stage(),
+            report: s.eval.clone(),
+            wall_s: s.eval_wall_s,
+        });
+        baselines.push((from, s));
+    }
     let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
         .ok()
         .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
-    let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &offline, &online);
+    let stages = Stages { offline: &offline, online: &online, baselines: &baselines };
+    let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &stages);
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
     println!("{report}");
@@ -151,9 +164,9 @@ fn report(
     methods: &[Method],
     teacher_train_s: Option<f64>,
     dataset: (&evpilot_learn::dataset::Dataset, f64),
-    offline: &OfflineSummary,
-    online: &OnlineSummary,
+    stages: &Stages<'_>,
 ) -> String {
+    let (offline, online) = (stages.offline, stages.online);
     let mut r = String::new();
     let _ = writeln!(r, "# evpilot run `{}`\n\nConfig hash `{hash}`, seed {}.\n", cfg.name, cfg.seed);
     let _ = writeln!(r, "## Test forests (paper protocol)\n");
@@ -198,7 +211,11 @@ fn report(
         let _ = writeln!(r, "| teacher (PPO training, from `teacher/log.csv`; curve: `teacher/curve.svg`) | {t:.1} |");
     }
     for m in methods.iter().filter(|m| m.stage != "teacher") {
-        let rendering = if matches!(m.stage, "offline" | "online") { ", events rendered online" } else { "" };
+        let rendering = if matches!(m.stage, "offline" | "online" | "dagger" | "bc-dagger") {
+            ", events rendered online"
+        } else {
+            ""
+        };
         let _ = writeln!(r, "| {} (evaluation{rendering}) | {:.2} |", m.stage, m.wall_s);
     }
     let (ds, ds_s) = dataset;
@@ -214,6 +231,17 @@ fn report(
         "| online approximate IL ({} env steps, {} frames rendered; curve: `online/curve.svg`) | {:.1} |",
         online.env_steps, online.frames_rendered, online.train_wall_s
     );
+    for (from, s) in stages.baselines {
+        let _ = writeln!(
+            r,
+            "| {} ({} env steps, {} frames rendered; curve: `{}/curve.svg`) | {:.1} |",
+            from.stage(),
+            s.env_steps,
+            s.frames_rendered,
+            from.stage(),
+            s.train_wall_s
+        );
+    }
     let m = &ds.manifest;
     let bytes: u64 = m.shards.iter().map(|s| s.bytes).sum();
     let [h, w, c] = m.shapes.events_hwc;
@@ -237,5 +265,33 @@ fn report(
         h.approx_action_mse,
         h.feature_l1
     );
+    let _ = writeln!(
+        r,
+        "\n## Policy stage: online training time at the same online budget\n\n| Method | Env steps | Frames rendered | Wall time [s] | × approx IL |\n|---|---|---|---|---|"
+    );
+    let base = online.train_wall_s.max(1e-9);
+    let _ = writeln!(
+        r,
+        "| Approx IL | {} | {} | {:.1} | 1.0 |",
+        online.env_steps, online.frames_rendered, online.train_wall_s
+    );
+    for (from, s) in stages.baselines {
+        let _ = writeln!(
+            r,
+            "| {} | {} | {} | {:.1} | {:.1} |",
+            from.stage(),
+            s.env_steps,
+            s.frames_rendered,
+            s.train_wall_s,
+            s.train_wall_s / base
+        );
+    }
     r
+}
+
+/// Summaries of the event stages for the report.
+struct Stages<'a> {
+    offline: &'a OfflineSummary,
+    online: &'a OnlineSummary,
+    baselines: &'a [(DaggerStart, DaggerSummary)],
 }

@@ -203,6 +203,8 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     )
     .unwrap();
     table.insert("online".into(), online.into());
+    let dagger: toml::Table = toml::from_str("batch_sequences = 2\nbptt_steps = 2\nburn_in_steps = 1\n").unwrap();
+    table.insert("dagger".into(), dagger.into());
     let path = dir.join(format!("tiny{updates}.toml"));
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     path
@@ -219,7 +221,9 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("| PPO state teacher |"), "{report}");
     assert!(report.contains("| scripted hover-and-go (reference"), "{report}");
     assert!(report.contains("via MSP + simulated FC"), "{report}");
-    assert_eq!(report.matches("| 19 | 0.05 |").count(), 5, "per-forest rows for the five evaluations");
+    assert_eq!(report.matches("| 19 | 0.05 |").count(), 7, "per-forest rows for the seven evaluations");
+    assert!(report.contains("| BC+DAgger (online rendering) |") && report.contains("| DAgger (online rendering) |"));
+    assert!(report.contains("## Policy stage"), "{report}");
     assert!(report.contains("| Approx IL (offline + online through F̂_S, no rendering) |"), "{report}");
     assert!(report.contains("0 frames rendered"), "{report}");
     assert!(report.contains("| BC event student (offline) |"), "{report}");
@@ -238,7 +242,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 6);
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 8);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
     // The event student flies given forests with `evpilot eval`, rendering events online.
     let student = d.join("runs/tiny/offline/student.safetensors");

@@ -1,0 +1,185 @@
+//! `evpilot dagger`: the DAgger baselines with online event rendering, on the `[online]` budget —
+//! `--from scratch` ("DAgger", into `runs/<name>/dagger/`) or `--from offline` ("BC+DAgger", into
+//! `runs/<name>/bc-dagger/`) — then the student flown on the 20 test forests with online rendering.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use evpilot_learn::dagger::{self, Start};
+use evpilot_learn::eval::{self, EvalReport};
+use evpilot_learn::event_pilot::evaluate_student;
+use evpilot_learn::offline::OfflineFiles;
+use evpilot_learn::teacher::TeacherPolicy;
+use evpilot_sim::EnvModel;
+use evpilot_sim::render::frames_rendered;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
+
+/// Where the baseline starts (command-line form of [`Start`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DaggerStart {
+    /// Fresh networks: "DAgger".
+    Scratch,
+    /// The offline student: "BC+DAgger".
+    Offline,
+}
+
+impl DaggerStart {
+    fn start(self) -> Start {
+        match self {
+            Self::Scratch => Start::Scratch,
+            Self::Offline => Start::Offline,
+        }
+    }
+
+    /// The stage directory name.
+    pub fn stage(self) -> &'static str {
+        match self {
+            Self::Scratch => "dagger",
+            Self::Offline => "bc-dagger",
+        }
+    }
+
+    fn label(self) -> &'static str {
+        match self {
+            Self::Scratch => "DAgger (online rendering)",
+            Self::Offline => "BC+DAgger (online rendering)",
+        }
+    }
+}
+
+/// Arguments of `evpilot dagger`.
+#[derive(Debug, clap::Args)]
+pub struct DaggerArgs {
+    /// Run config (TOML), e.g. `configs/quick.toml`.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Directory that holds run directories.
+    #[arg(long, default_value = "runs")]
+    pub runs_dir: PathBuf,
+    /// Start from fresh networks (DAgger) or from the offline student (BC+DAgger).
+    #[arg(long, value_enum, default_value = "offline")]
+    pub from: DaggerStart,
+    /// Train again even when the stage's output exists for the same config hash.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// What a DAgger stage produced (`summary.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DaggerSummary {
+    /// Online training with rendering, s.
+    pub train_wall_s: f64,
+    /// Environment steps flown (each rendered).
+    pub env_steps: u64,
+    /// Frames rendered during training.
+    pub frames_rendered: u64,
+    /// Closed-loop evaluation, s.
+    pub eval_wall_s: f64,
+    /// The student on the test forests.
+    pub eval: EvalReport,
+}
+
+/// Runs `evpilot dagger`.
+pub fn run(args: &DaggerArgs) -> Result<()> {
+    let cfg = PipelineConfig::load(&args.config)?;
+    let run_dir = args.runs_dir.join(&cfg.name);
+    let (dir, s) = dagger_stage(&cfg, &run_dir, args.from, args.force)?;
+    println!(
+        "{}: {} env steps in {:.1} s, {} frames rendered",
+        args.from.label(),
+        s.env_steps,
+        s.train_wall_s,
+        s.frames_rendered
+    );
+    for d in &s.eval.per_density {
+        println!(
+            "δ = {}: success {:.2}, mean velocity {:.2} m/s",
+            d.density_per_m2, d.success_rate, d.mean_velocity_mps
+        );
+    }
+    println!("student: {}", dagger::student_path(&dir).display());
+    Ok(())
+}
+
+/// Trains and evaluates the baseline unless done for the config hash.
+pub fn dagger_stage(
+    cfg: &PipelineConfig,
+    run_dir: &Path,
+    from: DaggerStart,
+    force: bool,
+) -> Result<(PathBuf, DaggerSummary)> {
+    let name = from.stage();
+    let hash = cfg.stage_hash(StageDeps::DAGGER)?;
+    let stage = Stage::new(run_dir, name, &hash);
+    let summary_path = stage.dir.join("summary.json");
+    if stage.is_done() && !force {
+        tracing::info!("stage {name}: output exists for config {hash}, skipped");
+        let text =
+            std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
+        return Ok((stage.dir, serde_json::from_str(&text).context("parsing the DAgger summary")?));
+    }
+    let offline_name = crate::offline_cmd::stage_name(cfg.offline.use_real);
+    let offline = Stage::new(run_dir, offline_name, &cfg.stage_hash(StageDeps::OFFLINE)?);
+    if !offline.is_done() {
+        anyhow::bail!(
+            "no finished offline stage in {} (run `evpilot offline --config …` first)",
+            offline.dir.display()
+        );
+    }
+    let model = EnvModel::new(cfg.sim.clone())?;
+    let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
+    let teacher = TeacherPolicy::load(&teacher_path)
+        .with_context(|| format!("loading the teacher {}", teacher_path.display()))?;
+    let bar = ProgressBar::new(cfg.online.rounds as u64).with_style(
+        ProgressStyle::with_template(&format!(
+            "{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let frames_before = frames_rendered();
+    let student = OfflineFiles::in_dir(&offline.dir).student;
+    let out = dagger::train(
+        &model,
+        &teacher,
+        &student,
+        from.start(),
+        &cfg.online,
+        &cfg.dagger,
+        cfg.seed,
+        &stage.dir,
+        &mut |r| {
+            bar.set_position(r.round as u64 + 1);
+            bar.set_message(format!("share {:.2} action MSE {:.4} loss {:.4}", r.share, r.action_mse, r.online_loss));
+        },
+    )
+    .with_context(|| format!("training {}", from.label()))?;
+    bar.finish();
+    let frames = frames_rendered() - frames_before;
+    let cases = eval::paper_cases();
+    let bar = ProgressBar::new(cases.len() as u64).with_style(
+        ProgressStyle::with_template("student eval {bar:30} {pos}/{len} forests [{elapsed}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let t0 = Instant::now();
+    let eval_dir = stage.dir.join("eval");
+    let report =
+        evaluate_student(&model, from.label(), &cases, &dagger::student_path(&stage.dir), Some(&eval_dir), &|| {
+            bar.inc(1)
+        })?;
+    bar.finish_and_clear();
+    report.write(&eval_dir)?;
+    let summary = DaggerSummary {
+        train_wall_s: out.wall_s,
+        env_steps: out.env_steps,
+        frames_rendered: frames,
+        eval_wall_s: t0.elapsed().as_secs_f64(),
+        eval: report,
+    };
+    write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    stage.mark_done()?;
+    Ok((stage.dir, summary))
+}
