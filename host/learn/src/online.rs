@@ -459,7 +459,9 @@ pub fn train(
             let a_t = tensor(pick(&buffer.action, 4, &rows), 4);
             let h_approx = nets.approx.forward(&o).detach();
             let online = mse(&nets.decoder.forward(&h_approx, &o), &a_t);
-            let mut total = online.shallow_clone();
+            online_sum += online.double_value(&[]);
+            // `online` moves here (a shallow clone would share storage with the in-place `+=`).
+            let mut total = online;
             if let Some(set) = align {
                 let d = set.h_s.len() / set.rows();
                 let rows: Vec<usize> = (0..cfg.align_batch).map(|_| rng.random_range(0..set.rows())).collect();
@@ -473,7 +475,6 @@ pub fn train(
                 align_sum += loss.double_value(&[]);
                 total += loss;
             }
-            online_sum += online.double_value(&[]);
             adam.zero_grad();
             total.backward();
             adam.clip_grad_norm(cfg.max_grad_norm);
@@ -651,6 +652,34 @@ mod tests {
         train(&model, &teacher, &offline, Some(&set), &cfg(3), 1, &resumed, true, &mut |r| rows.push(*r)).unwrap();
         assert_eq!(rows.iter().map(|r| r.round).collect::<Vec<_>>(), [2]);
         assert!(changed(&straight.join("student.safetensors"), &resumed.join("student.safetensors")).is_empty());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn the_update_loss_measures_the_same_difference_as_the_rollout() {
+        // With a zero learning rate nothing moves: the loss on the aggregated rows (sampled with
+        // replacement) estimates the rollout's mean squared teacher–student difference.
+        let dir = tmp("consistent");
+        let (model, teacher, offline, _) = setup(&dir);
+        let cfg = OnlineConfig {
+            updates_per_round: 20,
+            batch_size: 64,
+            lr: Schedule::Constant { lr: 0.0 },
+            ..tiny(1, Trainable::Decoder, false)
+        };
+        let mut rows = Vec::new();
+        train(&model, &teacher, &offline, None, &cfg, 1, &dir.join("o"), false, &mut |r| rows.push(*r)).unwrap();
+        let r = rows[0];
+        assert!((r.online_loss - r.action_mse).abs() < 0.25 * r.action_mse, "{r:?}");
+        // The same with the alignment update in the step (other batches: the alignment draws from
+        // the same generator): the online loss stays its own figure.
+        let (_, _, _, set) = setup(&dir);
+        let cfg = OnlineConfig { offline_align: true, ..cfg };
+        let mut rows = Vec::new();
+        train(&model, &teacher, &offline, Some(&set), &cfg, 1, &dir.join("a"), false, &mut |r| rows.push(*r)).unwrap();
+        let a = rows[0];
+        assert!((a.online_loss - a.action_mse).abs() < 0.25 * a.action_mse, "{a:?}");
+        assert!(rows[0].align_loss > 0.0);
         std::fs::remove_dir_all(dir).unwrap();
     }
 
