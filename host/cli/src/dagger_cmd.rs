@@ -3,20 +3,17 @@
 //! `runs/<name>/bc-dagger/`) — then the student flown on the 20 test forests with online rendering.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{Context, Result};
 use evpilot_learn::dagger::{self, Start};
-use evpilot_learn::eval::{self, EvalReport};
-use evpilot_learn::event_pilot::evaluate_student;
+use evpilot_learn::eval::EvalReport;
 use evpilot_learn::offline::OfflineFiles;
 use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_sim::EnvModel;
 use evpilot_sim::render::frames_rendered;
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
+use crate::pipeline::{PipelineConfig, Stage, StageDeps, eval_student_to_dir, progress_bar};
 
 /// Where the baseline starts (command-line form of [`Start`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -115,12 +112,9 @@ pub fn dagger_stage(
     let name = from.stage();
     let hash = cfg.stage_hash(StageDeps::DAGGER)?;
     let stage = Stage::new(run_dir, name, &hash);
-    let summary_path = stage.dir.join("summary.json");
-    if stage.is_done() && !force {
+    if !force && let Some(summary) = stage.finished_summary()? {
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
-        let text =
-            std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
-        return Ok((stage.dir, serde_json::from_str(&text).context("parsing the DAgger summary")?));
+        return Ok((stage.dir, summary));
     }
     let offline_name = crate::offline_cmd::stage_name(cfg.offline.use_real);
     let offline = Stage::new(run_dir, offline_name, &cfg.stage_hash(StageDeps::OFFLINE)?);
@@ -134,11 +128,9 @@ pub fn dagger_stage(
     let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
     let teacher = TeacherPolicy::load(&teacher_path)
         .with_context(|| format!("loading the teacher {}", teacher_path.display()))?;
-    let bar = ProgressBar::new(cfg.online.rounds as u64).with_style(
-        ProgressStyle::with_template(&format!(
-            "{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = progress_bar(
+        cfg.online.rounds,
+        &format!("{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let frames_before = frames_rendered();
     let student = OfflineFiles::in_dir(&offline.dir).student;
@@ -159,27 +151,15 @@ pub fn dagger_stage(
     .with_context(|| format!("training {}", from.label()))?;
     bar.finish();
     let frames = frames_rendered() - frames_before;
-    let cases = eval::paper_cases();
-    let bar = ProgressBar::new(cases.len() as u64).with_style(
-        ProgressStyle::with_template("student eval {bar:30} {pos}/{len} forests [{elapsed}]")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let t0 = Instant::now();
-    let eval_dir = stage.dir.join("eval");
-    let report =
-        evaluate_student(&model, from.label(), &cases, &dagger::student_path(&stage.dir), Some(&eval_dir), &|| {
-            bar.inc(1)
-        })?;
-    bar.finish_and_clear();
-    report.write(&eval_dir)?;
+    let (report, eval_wall_s) =
+        eval_student_to_dir(&model, from.label(), &dagger::student_path(&stage.dir), &stage.dir.join("eval"))?;
     let summary = DaggerSummary {
         train_wall_s: out.wall_s,
         env_steps: out.env_steps,
         frames_rendered: frames,
-        eval_wall_s: t0.elapsed().as_secs_f64(),
+        eval_wall_s,
         eval: report,
     };
-    write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
-    stage.mark_done()?;
+    stage.finish(&summary)?;
     Ok((stage.dir, summary))
 }

@@ -10,7 +10,6 @@ use evpilot_learn::real::SyntheticReal;
 use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_sim::EnvModel;
 use evpilot_sim::events::camera_rig::DomainShift;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::pipeline::{PipelineConfig, Stage, StageDeps};
 
@@ -85,12 +84,9 @@ fn render_stage(
     let model = EnvModel::new(what.sim)?;
     let teacher = TeacherPolicy::load(teacher_path)
         .with_context(|| format!("loading the teacher {} (run `evpilot teacher` first)", teacher_path.display()))?;
-    let total = (d.n_envs * d.steps_per_env) as u64;
-    let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template(&format!(
-            "{name} {{bar:30}} {{pos}}/{{len}} steps [{{elapsed}} < {{eta}}] {{per_sec}}"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = crate::pipeline::progress_bar(
+        d.n_envs * d.steps_per_env,
+        &format!("{name} {{bar:30}} {{pos}}/{{len}} steps [{{elapsed}} < {{eta}}] {{per_sec}}"),
     );
     let t0 = Instant::now();
     let on_shard = |steps: usize| bar.inc(steps as u64);

@@ -4,20 +4,17 @@
 //! `runs/<name>/offline/` (`offline-no-real/` with `--no-real`, the "BC w/o M3ED" ablation).
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::Dataset;
-use evpilot_learn::eval::{self, EvalReport};
-use evpilot_learn::event_pilot::evaluate_student;
+use evpilot_learn::eval::EvalReport;
 use evpilot_learn::offline::{self, HoldoutMetrics, OfflineFiles};
 use evpilot_learn::real::{self, RealConfig};
 use evpilot_learn::sequences::EventSequences;
 use evpilot_sim::EnvModel;
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
+use crate::pipeline::{PipelineConfig, Stage, StageDeps, eval_student_to_dir, progress_bar};
 
 /// Arguments of `evpilot offline`.
 #[derive(Debug, clap::Args)]
@@ -106,12 +103,9 @@ pub fn offline_stage(
     let name = stage_name(use_real);
     let hash = cfg.stage_hash(StageDeps::OFFLINE)?;
     let stage = Stage::new(run_dir, name, &hash);
-    let summary_path = stage.dir.join("summary.json");
-    if stage.is_done() && !force {
+    if !force && let Some(summary) = stage.finished_summary()? {
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
-        let text =
-            std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
-        return Ok((stage.dir, serde_json::from_str(&text).context("parsing the offline summary")?));
+        return Ok((stage.dir, summary));
     }
     let dataset_stage = Stage::new(run_dir, "dataset", &cfg.stage_hash(StageDeps::DATASET)?);
     if !dataset_stage.is_done() {
@@ -125,11 +119,9 @@ pub fn offline_stage(
     let (real, real_wall_s) = if use_real { real_set(cfg, run_dir, &teacher)? } else { (None, 0.0) };
     let mut off = cfg.offline.clone();
     off.use_real = use_real;
-    let bar = ProgressBar::new(off.iterations as u64).with_style(
-        ProgressStyle::with_template(&format!(
-            "{name} {{bar:30}} {{pos}}/{{len}} iterations [{{elapsed}} < {{eta}}] {{msg}}"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = progress_bar(
+        off.iterations,
+        &format!("{name} {{bar:30}} {{pos}}/{{len}} iterations [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let mut held = String::new();
     let out = offline::train(&ds, real, &cfg.student, &off, cfg.seed, &stage.dir, resume, &mut |row| {
@@ -150,29 +142,19 @@ pub fn offline_stage(
     .context("offline training")?;
     bar.finish();
     let model = EnvModel::new(cfg.sim.clone())?;
-    let cases = eval::paper_cases();
-    let bar = ProgressBar::new(cases.len() as u64).with_style(
-        ProgressStyle::with_template("student eval {bar:30} {pos}/{len} forests [{elapsed}]")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let t0 = Instant::now();
     let label = if use_real { "BC event student (offline)" } else { "BC event student w/o real data (offline)" };
-    let files = OfflineFiles::in_dir(&stage.dir);
-    let eval_dir = stage.dir.join("eval");
-    let report = evaluate_student(&model, label, &cases, &files.student, Some(&eval_dir), &|| bar.inc(1))?;
-    bar.finish_and_clear();
-    report.write(&eval_dir)?;
+    let student = OfflineFiles::in_dir(&stage.dir).student;
+    let (report, eval_wall_s) = eval_student_to_dir(&model, label, &student, &stage.dir.join("eval"))?;
     let summary = OfflineSummary {
         real_source: use_real.then(|| cfg.real.label().to_owned()),
         holdout: out.holdout,
         real_wall_s,
         train_wall_s: out.train_wall_s,
         features_wall_s: out.features_wall_s,
-        eval_wall_s: t0.elapsed().as_secs_f64(),
+        eval_wall_s,
         eval: report,
     };
-    write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
-    stage.mark_done()?;
+    stage.finish(&summary)?;
     Ok((stage.dir, summary))
 }
 

@@ -4,21 +4,18 @@
 //! `runs/<name>/online/` (`online-no-align/` with `--no-offline-align`).
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::Dataset;
-use evpilot_learn::eval::{self, EvalReport};
-use evpilot_learn::event_pilot::evaluate_student;
+use evpilot_learn::eval::EvalReport;
 use evpilot_learn::offline::OfflineFiles;
 use evpilot_learn::online::{self, AlignSet, OnlineFiles};
 use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_sim::EnvModel;
 use evpilot_sim::render::frames_rendered;
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
+use crate::pipeline::{PipelineConfig, Stage, StageDeps, eval_student_to_dir, progress_bar};
 
 /// Arguments of `evpilot online`.
 #[derive(Debug, clap::Args)]
@@ -85,12 +82,9 @@ pub fn online_stage(
     let name = if align { "online" } else { "online-no-align" };
     let hash = cfg.stage_hash(StageDeps::ONLINE)?;
     let stage = Stage::new(run_dir, name, &hash);
-    let summary_path = stage.dir.join("summary.json");
-    if stage.is_done() && !force {
+    if !force && let Some(summary) = stage.finished_summary()? {
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
-        let text =
-            std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
-        return Ok((stage.dir, serde_json::from_str(&text).context("parsing the online summary")?));
+        return Ok((stage.dir, summary));
     }
     let offline_name = crate::offline_cmd::stage_name(cfg.offline.use_real);
     let offline = Stage::new(run_dir, offline_name, &cfg.stage_hash(StageDeps::OFFLINE)?);
@@ -113,11 +107,9 @@ pub fn online_stage(
     };
     let mut online = cfg.online.clone();
     online.offline_align = align;
-    let bar = ProgressBar::new(online.rounds as u64).with_style(
-        ProgressStyle::with_template(&format!(
-            "{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = progress_bar(
+        online.rounds,
+        &format!("{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let frames_before = frames_rendered();
     let out = online::train(
@@ -143,31 +135,21 @@ pub fn online_stage(
     if frames != 0 {
         anyhow::bail!("the online stage rendered {frames} frames; it must render none");
     }
-    let cases = eval::paper_cases();
-    let bar = ProgressBar::new(cases.len() as u64).with_style(
-        ProgressStyle::with_template("student eval {bar:30} {pos}/{len} forests [{elapsed}]")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let t0 = Instant::now();
     let label = if align {
         "Approx IL (offline + online through F̂_S, no rendering)"
     } else {
         "Approx IL w/o offline alignment"
     };
-    let eval_dir = stage.dir.join("eval");
-    let files = OnlineFiles::in_dir(&stage.dir);
-    let report = evaluate_student(&model, label, &cases, &files.student, Some(&eval_dir), &|| bar.inc(1))?;
-    bar.finish_and_clear();
-    report.write(&eval_dir)?;
+    let student = OnlineFiles::in_dir(&stage.dir).student;
+    let (report, eval_wall_s) = eval_student_to_dir(&model, label, &student, &stage.dir.join("eval"))?;
     let summary = OnlineSummary {
         offline_align: align,
         train_wall_s: out.wall_s,
         env_steps: out.env_steps,
         frames_rendered: frames,
-        eval_wall_s: t0.elapsed().as_secs_f64(),
+        eval_wall_s,
         eval: report,
     };
-    write_atomic(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
-    stage.mark_done()?;
+    stage.finish(&summary)?;
     Ok((stage.dir, summary))
 }

@@ -83,14 +83,14 @@ impl PipelineConfig {
     pub fn stage_hash(&self, deps: StageDeps) -> Result<String> {
         let all = toml::Table::try_from(self)?;
         let mut picked = toml::Table::new();
-        for path in deps.0 {
+        for path in deps.paths() {
             let mut keys = path.split('.');
             let mut value = keys.next().and_then(|k| all.get(k));
             for key in keys {
                 value = value.and_then(|v| v.get(key));
             }
             if let Some(v) = value {
-                picked.insert((*path).to_owned(), v.clone());
+                picked.insert(path.to_owned(), v.clone());
             }
         }
         Ok(fnv1a(toml::to_string(&picked)?.as_bytes()))
@@ -106,94 +106,38 @@ fn fnv1a(bytes: &[u8]) -> String {
     format!("{h:016x}")
 }
 
-/// The config sections a stage's output depends on.
+/// The config sections a stage's output depends on: its own and those of the stage it builds on.
 #[derive(Clone, Copy, Debug)]
-pub struct StageDeps(pub &'static [&'static str]);
+pub struct StageDeps {
+    inherits: Option<&'static StageDeps>,
+    sections: &'static [&'static str],
+}
 
 impl StageDeps {
     /// Flights of the scripted controller: the simulator without the camera.
-    pub const REFERENCE: Self =
-        Self(&["sim.quad", "sim.dynamics", "sim.world", "sim.sensor", "sim.task", "sim.reward"]);
+    pub const REFERENCE: Self = Self {
+        inherits: None,
+        sections: &["sim.quad", "sim.dynamics", "sim.world", "sim.sensor", "sim.task", "sim.reward"],
+    };
     /// The PPO teacher: seed, simulator without the camera, teacher.
-    pub const TEACHER: Self =
-        Self(&["seed", "sim.quad", "sim.dynamics", "sim.world", "sim.sensor", "sim.task", "sim.reward", "teacher"]);
-    /// The event dataset: everything the teacher depends on, the camera and the dataset section.
-    pub const DATASET: Self = Self(&[
-        "seed",
-        "sim.quad",
-        "sim.dynamics",
-        "sim.world",
-        "sim.sensor",
-        "sim.task",
-        "sim.reward",
-        "sim.camera",
-        "teacher",
-        "dataset",
-    ]);
+    pub const TEACHER: Self = Self { inherits: Some(&Self::REFERENCE), sections: &["seed", "teacher"] };
+    /// The event dataset: the teacher's inputs, the camera and the dataset section.
+    pub const DATASET: Self = Self { inherits: Some(&Self::TEACHER), sections: &["sim.camera", "dataset"] };
     /// The real-world set (the synthetic stand-in is rendered with the teacher).
-    pub const REAL: Self = Self(&[
-        "seed",
-        "sim.quad",
-        "sim.dynamics",
-        "sim.world",
-        "sim.sensor",
-        "sim.task",
-        "sim.reward",
-        "sim.camera",
-        "teacher",
-        "real",
-    ]);
+    pub const REAL: Self = Self { inherits: Some(&Self::TEACHER), sections: &["sim.camera", "real"] };
     /// Offline training and the student's evaluation: the dataset, the real set, the student.
-    pub const OFFLINE: Self = Self(&[
-        "seed",
-        "sim.quad",
-        "sim.dynamics",
-        "sim.world",
-        "sim.sensor",
-        "sim.task",
-        "sim.reward",
-        "sim.camera",
-        "teacher",
-        "dataset",
-        "real",
-        "student",
-        "offline",
-    ]);
-    /// Online fine-tuning: everything offline training depends on, and the online section.
-    pub const ONLINE: Self = Self(&[
-        "seed",
-        "sim.quad",
-        "sim.dynamics",
-        "sim.world",
-        "sim.sensor",
-        "sim.task",
-        "sim.reward",
-        "sim.camera",
-        "teacher",
-        "dataset",
-        "real",
-        "student",
-        "offline",
-        "online",
-    ]);
-    /// The DAgger baselines: the online stage's inputs and the dagger section.
-    pub const DAGGER: Self = Self(&[
-        "seed",
-        "sim.quad",
-        "sim.dynamics",
-        "sim.world",
-        "sim.sensor",
-        "sim.task",
-        "sim.reward",
-        "sim.camera",
-        "teacher",
-        "dataset",
-        "real",
-        "student",
-        "offline",
-        "online",
-        "dagger",
-    ]);
+    pub const OFFLINE: Self = Self { inherits: Some(&Self::DATASET), sections: &["real", "student", "offline"] };
+    /// Online fine-tuning: offline training's inputs and the online section.
+    pub const ONLINE: Self = Self { inherits: Some(&Self::OFFLINE), sections: &["online"] };
+    /// The DAgger baselines: the online stage's inputs (its budget) and the dagger section.
+    pub const DAGGER: Self = Self { inherits: Some(&Self::ONLINE), sections: &["dagger"] };
+
+    /// Every dotted section path, own and inherited.
+    pub fn paths(&self) -> Vec<&'static str> {
+        let mut out = self.inherits.map(Self::paths).unwrap_or_default();
+        out.extend_from_slice(self.sections);
+        out
+    }
 }
 
 /// A stage's output directory inside a run directory.
@@ -219,6 +163,22 @@ impl Stage {
         write_atomic(&self.dir.join(".done"), self.hash.as_bytes())
     }
 
+    /// The stage's `summary.json` when the stage finished for this config hash (`None` otherwise).
+    pub fn finished_summary<T: serde::de::DeserializeOwned>(&self) -> Result<Option<T>> {
+        if !self.is_done() {
+            return Ok(None);
+        }
+        let path = self.dir.join("summary.json");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        Ok(Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?))
+    }
+
+    /// Writes `summary.json` and marks the stage finished.
+    pub fn finish<T: Serialize>(&self, summary: &T) -> Result<()> {
+        write_atomic(&self.dir.join("summary.json"), serde_json::to_string_pretty(summary)?.as_bytes())?;
+        self.mark_done()
+    }
+
     /// Records the stage's wall time in seconds, exactly (a re-run reports the same figure).
     pub fn write_wall_s(&self, wall_s: f64) -> Result<()> {
         write_atomic(&self.dir.join("wall_s.txt"), wall_s.to_string().as_bytes())
@@ -228,6 +188,30 @@ impl Stage {
     pub fn wall_s(&self) -> f64 {
         std::fs::read_to_string(self.dir.join("wall_s.txt")).ok().and_then(|w| w.trim().parse().ok()).unwrap_or(0.0)
     }
+}
+
+/// A progress bar of `len` steps drawn with the indicatif `template`.
+pub fn progress_bar(len: usize, template: &str) -> indicatif::ProgressBar {
+    indicatif::ProgressBar::new(len as u64).with_style(
+        indicatif::ProgressStyle::with_template(template).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    )
+}
+
+/// Flies the event student at `path` on the paper's 20 test forests with events rendered online,
+/// writing the report and plots into `out`; returns the report and the wall time, s.
+pub fn eval_student_to_dir(
+    model: &EnvModel,
+    label: &str,
+    path: &Path,
+    out: &Path,
+) -> Result<(evpilot_learn::eval::EvalReport, f64)> {
+    let cases = evpilot_learn::eval::paper_cases();
+    let bar = progress_bar(cases.len(), "student eval {bar:30} {pos}/{len} forests [{elapsed}]");
+    let t0 = std::time::Instant::now();
+    let report = evpilot_learn::event_pilot::evaluate_student(model, label, &cases, path, Some(out), &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    report.write(out)?;
+    Ok((report, t0.elapsed().as_secs_f64()))
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename, so a crash never leaves a torn file.

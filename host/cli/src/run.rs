@@ -23,7 +23,6 @@ use evpilot_learn::eval::{self, EvalCase, EvalReport};
 use evpilot_sim::controller::HoverAndGo;
 use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
 use evpilot_sim::{EnvModel, Policy, Scenario};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::dagger_cmd::{DaggerStart, DaggerSummary};
 use crate::offline_cmd::OfflineSummary;
@@ -131,10 +130,8 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
     }
     let model = EnvModel::new(cfg.sim.clone())?;
     let cases = eval::paper_cases();
-    let bar = ProgressBar::new(cases.len() as u64).with_style(
-        ProgressStyle::with_template(&format!("{name} {{bar:30}} {{pos}}/{{len}} forests [{{elapsed}}]"))
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar =
+        crate::pipeline::progress_bar(cases.len(), &format!("{name} {{bar:30}} {{pos}}/{{len}} forests [{{elapsed}}]"));
     let t0 = Instant::now();
     let report = match r {
         Reference::Direct => {

@@ -10,7 +10,7 @@ use evpilot_learn::event_pilot::evaluate_student;
 use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_learn::teacher_train::{self, TeacherFiles};
 use evpilot_sim::{EnvModel, Policy};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 
 use crate::pipeline::{PipelineConfig, Stage, StageDeps};
 
@@ -51,10 +51,8 @@ pub fn teacher_stage(cfg: &PipelineConfig, run_dir: &Path, resume: bool, force: 
     }
     let model = EnvModel::new(cfg.sim.clone())?;
     let t = &cfg.teacher;
-    let bar = ProgressBar::new(t.ppo.updates as u64).with_style(
-        ProgressStyle::with_template("teacher {bar:30} {pos}/{len} updates [{elapsed} < {eta}] {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar =
+        crate::pipeline::progress_bar(t.ppo.updates, "teacher {bar:30} {pos}/{len} updates [{elapsed} < {eta}] {msg}");
     let mut last_eval = String::new();
     let policy = teacher_train::train(&model, t, &stage.dir, resume, &mut |row| {
         let s = &row.stats;
@@ -164,10 +162,7 @@ fn eval_to_dir(
 }
 
 fn eval_bar(runs: usize) -> ProgressBar {
-    ProgressBar::new(runs as u64).with_style(
-        ProgressStyle::with_template("eval {bar:30} {pos}/{len} runs [{elapsed}]")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    )
+    crate::pipeline::progress_bar(runs, "eval {bar:30} {pos}/{len} runs [{elapsed}]")
 }
 
 fn summary_lines(r: &eval::EvalReport) -> String {

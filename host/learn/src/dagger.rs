@@ -313,7 +313,6 @@ mod tests {
     use crate::dataset::tests::tiny;
     use crate::online::Sampling;
     use crate::sgdr::Schedule;
-    use crate::student::StudentConfig;
     use crate::student_model::{MapScales, StudentShapes};
 
     fn episode(first: u16, n: usize) -> EventSequences {
@@ -347,16 +346,7 @@ mod tests {
         let (model, teacher, _) = tiny();
         let dir = std::env::temp_dir().join(format!("evpilot-dagger-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let cfg = StudentConfig {
-            width_mult: 0.25,
-            stages: 3,
-            conv_gru_after: vec![2, 3],
-            feature_dim: 8,
-            projection_hidden: 16,
-            approx_hidden: vec![16],
-            aux_hidden: vec![16],
-            ..StudentConfig::default()
-        };
+        let cfg = crate::student::tiny_config();
         let shapes = StudentShapes { events_hwc: [12, 16, 2], obs_dim: 33, band_len: 24, distance_bins: 10 };
         let norm = Student::fit_obs_norm(&[0.0; 33], 33);
         let s = Student::new(&cfg, shapes, norm, MapScales { band_m: 10.0, distance_m: 10.0 }, 1, Device::Cpu).unwrap();

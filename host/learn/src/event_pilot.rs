@@ -117,7 +117,6 @@ mod tests {
     use crate::dataset::tests::{tiny, tmp};
     use crate::dataset::{Dataset, generate};
     use crate::sequences::EventSequences;
-    use crate::student::StudentConfig;
     use crate::student_model::{MapScales, StudentShapes};
     use tch::Device;
 
@@ -129,16 +128,7 @@ mod tests {
         let ds = Dataset::open(&dir).unwrap();
         let seqs = EventSequences::from_dataset(&ds, &[0, 1, 2], true).unwrap();
         let labels = seqs.sim.as_ref().unwrap();
-        let student_cfg = StudentConfig {
-            width_mult: 0.25,
-            stages: 3,
-            conv_gru_after: vec![2, 3],
-            feature_dim: 8,
-            projection_hidden: 16,
-            approx_hidden: vec![16],
-            aux_hidden: vec![16],
-            ..StudentConfig::default()
-        };
+        let student_cfg = crate::student::tiny_config();
         let shapes = StudentShapes { events_hwc: seqs.hwc, obs_dim: 33, band_len: seqs.band_len, distance_bins: 10 };
         let scales = MapScales { band_m: 10.0, distance_m: 10.0 };
         let norm = Student::fit_obs_norm(&labels.obs, 33);

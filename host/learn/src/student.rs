@@ -467,6 +467,21 @@ impl StudentNets {
     }
 }
 
+/// A student small enough for tests: 3 stages at width 0.25, ConvGRUs after stages 2 and 3, h_S of 8.
+#[cfg(test)]
+pub(crate) fn tiny_config() -> StudentConfig {
+    StudentConfig {
+        width_mult: 0.25,
+        stages: 3,
+        conv_gru_after: vec![2, 3],
+        feature_dim: 8,
+        projection_hidden: 16,
+        approx_hidden: vec![16],
+        aux_hidden: vec![16],
+        ..StudentConfig::default()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
