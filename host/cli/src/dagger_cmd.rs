@@ -7,8 +7,6 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use evpilot_learn::dagger::{self, Start};
 use evpilot_learn::eval::EvalReport;
-use evpilot_learn::offline::OfflineFiles;
-use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_sim::EnvModel;
 use evpilot_sim::render::frames_rendered;
 use serde::{Deserialize, Serialize};
@@ -116,24 +114,15 @@ pub fn dagger_stage(
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
         return Ok((stage.dir, summary));
     }
-    let offline_name = crate::offline_cmd::stage_name(cfg.offline.use_real);
-    let offline = Stage::new(run_dir, offline_name, &cfg.stage_hash(StageDeps::OFFLINE)?);
-    if !offline.is_done() {
-        anyhow::bail!(
-            "no finished offline stage in {} (run `evpilot offline --config …` first)",
-            offline.dir.display()
-        );
-    }
+    let off = crate::offline_cmd::finished_offline(cfg, run_dir)?;
     let model = EnvModel::new(cfg.sim.clone())?;
-    let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
-    let teacher = TeacherPolicy::load(&teacher_path)
-        .with_context(|| format!("loading the teacher {}", teacher_path.display()))?;
+    let teacher = crate::offline_cmd::run_teacher(run_dir)?;
     let bar = progress_bar(
         cfg.online.rounds,
         &format!("{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let frames_before = frames_rendered();
-    let student = OfflineFiles::in_dir(&offline.dir).student;
+    let student = off.student;
     let out = dagger::train(
         &model,
         &teacher,

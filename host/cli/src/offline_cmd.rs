@@ -86,6 +86,25 @@ fn summary_text(s: &OfflineSummary) -> String {
     t
 }
 
+/// The files of the run's finished offline stage (an error saying what to run when there is none).
+pub fn finished_offline(cfg: &PipelineConfig, run_dir: &Path) -> Result<OfflineFiles> {
+    let offline = Stage::new(run_dir, stage_name(cfg.offline.use_real), &cfg.stage_hash(StageDeps::OFFLINE)?);
+    if !offline.is_done() {
+        anyhow::bail!(
+            "no finished offline stage in {} (run `evpilot offline --config …` first)",
+            offline.dir.display()
+        );
+    }
+    Ok(OfflineFiles::in_dir(&offline.dir))
+}
+
+/// The run's teacher (`teacher/teacher.safetensors`).
+pub fn run_teacher(run_dir: &Path) -> Result<evpilot_learn::teacher::TeacherPolicy> {
+    let path = run_dir.join("teacher").join("teacher.safetensors");
+    evpilot_learn::teacher::TeacherPolicy::load(&path)
+        .with_context(|| format!("loading the teacher {}", path.display()))
+}
+
 /// The stage directory name for `use_real`.
 pub fn stage_name(use_real: bool) -> &'static str {
     if use_real { "offline" } else { "offline-no-real" }

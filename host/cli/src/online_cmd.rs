@@ -8,9 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::Dataset;
 use evpilot_learn::eval::EvalReport;
-use evpilot_learn::offline::OfflineFiles;
 use evpilot_learn::online::{self, AlignSet, OnlineFiles};
-use evpilot_learn::teacher::TeacherPolicy;
 use evpilot_sim::EnvModel;
 use evpilot_sim::render::frames_rendered;
 use serde::{Deserialize, Serialize};
@@ -86,19 +84,9 @@ pub fn online_stage(
         tracing::info!("stage {name}: output exists for config {hash}, skipped");
         return Ok((stage.dir, summary));
     }
-    let offline_name = crate::offline_cmd::stage_name(cfg.offline.use_real);
-    let offline = Stage::new(run_dir, offline_name, &cfg.stage_hash(StageDeps::OFFLINE)?);
-    if !offline.is_done() {
-        anyhow::bail!(
-            "no finished offline stage in {} (run `evpilot offline --config …` first)",
-            offline.dir.display()
-        );
-    }
-    let off = OfflineFiles::in_dir(&offline.dir);
+    let off = crate::offline_cmd::finished_offline(cfg, run_dir)?;
     let model = EnvModel::new(cfg.sim.clone())?;
-    let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
-    let teacher = TeacherPolicy::load(&teacher_path)
-        .with_context(|| format!("loading the teacher {}", teacher_path.display()))?;
+    let teacher = crate::offline_cmd::run_teacher(run_dir)?;
     let align_set = if align {
         let ds = Dataset::open(&run_dir.join("dataset"))?;
         Some(AlignSet::load(&ds, &off.features).context("loading the offline rows and their h_S")?)
