@@ -230,7 +230,12 @@ fn draw_panels(panels: &[Panel<'_>], x_label: &str, out: &Path, title: &str) -> 
         let points = series.iter().flat_map(|(_, s)| s.iter());
         let x_max = points.clone().map(|p| p.0).fold(1.0, f64::max);
         let (lo, hi) = points.fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-        let (lo, hi) = if lo > hi { (1e-3, 1.0) } else { (lo * 0.8, hi * 1.25) };
+        // Whole decades, so the log axis always has labelled ticks at both ends.
+        let (lo, hi) = if lo > hi {
+            (1e-3, 1.0)
+        } else {
+            (0.999 * 10f64.powf(lo.log10().floor()), 1.001 * 10f64.powf(hi.log10().ceil()))
+        };
         let mut c = ChartBuilder::on(area)
             .margin(10)
             .x_label_area_size(35)
