@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::Dataset;
 use evpilot_learn::eval::EvalReport;
-use evpilot_learn::online::{self, AlignSet, OnlineFiles};
+use evpilot_learn::online::{self, AlignSet, OnlineFiles, Trainable};
 use evpilot_sim::EnvModel;
 use evpilot_sim::render::frames_rendered;
 use serde::{Deserialize, Serialize};
@@ -27,6 +27,10 @@ pub struct OnlineArgs {
     /// Without the offline alignment update (the paper's ablation), into `online-no-align/`.
     #[arg(long)]
     pub no_offline_align: bool,
+    /// Train this part of the shared decoder instead of `[online] trainable` (the paper's Table 2):
+    /// vector_fusion, decoder, biases or last_layer; into `online-<part>/`.
+    #[arg(long, value_parser = parse_trainable)]
+    pub trainable: Option<Trainable>,
     /// Continue from the last checkpoint of an interrupted run instead of starting over.
     #[arg(long)]
     pub resume: bool,
@@ -40,6 +44,8 @@ pub struct OnlineArgs {
 pub struct OnlineSummary {
     /// Whether the offline alignment update ran.
     pub offline_align: bool,
+    /// The trained part of the shared decoder.
+    pub trainable: Trainable,
     /// Online training, s.
     pub train_wall_s: f64,
     /// Environment steps flown online.
@@ -57,7 +63,8 @@ pub fn run(args: &OnlineArgs) -> Result<()> {
     let cfg = PipelineConfig::load(&args.config)?;
     let run_dir = args.runs_dir.join(&cfg.name);
     let align = cfg.online.offline_align && !args.no_offline_align;
-    let (dir, s) = online_stage(&cfg, &run_dir, align, args.resume, args.force)?;
+    let variant = Variant { align, trainable: args.trainable.unwrap_or(cfg.online.trainable) };
+    let (dir, s) = online_stage(&cfg, &run_dir, variant, args.resume, args.force)?;
     println!("online: {} env steps in {:.1} s, {} frames rendered", s.env_steps, s.train_wall_s, s.frames_rendered);
     for d in &s.eval.per_density {
         println!(
@@ -69,15 +76,44 @@ pub fn run(args: &OnlineArgs) -> Result<()> {
     Ok(())
 }
 
+fn parse_trainable(s: &str) -> Result<Trainable, String> {
+    toml::Value::String(s.to_owned())
+        .try_into()
+        .map_err(|_| format!("`{s}`: one of vector_fusion, decoder, biases, last_layer"))
+}
+
+/// Which online run: with or without the offline alignment, and the trained part of A.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Variant {
+    /// The offline alignment update.
+    pub align: bool,
+    /// The trained part of the shared decoder.
+    pub trainable: Trainable,
+}
+
+impl Variant {
+    /// The stage directory name: `online`, `online-no-align`, with `-<part>` when `trainable` is not
+    /// the config's.
+    fn stage_name(self, cfg: &PipelineConfig) -> String {
+        let base = if self.align { "online" } else { "online-no-align" };
+        if self.trainable == cfg.online.trainable {
+            return base.to_owned();
+        }
+        let part = toml::Value::try_from(self.trainable).map(|v| v.as_str().unwrap_or_default().to_owned());
+        format!("{base}-{}", part.unwrap_or_default())
+    }
+}
+
 /// Fine-tunes and evaluates unless done for the config hash; returns the stage directory and summary.
 pub fn online_stage(
     cfg: &PipelineConfig,
     run_dir: &Path,
-    align: bool,
+    variant: Variant,
     resume: bool,
     force: bool,
 ) -> Result<(PathBuf, OnlineSummary)> {
-    let name = if align { "online" } else { "online-no-align" };
+    let align = variant.align;
+    let name = &variant.stage_name(cfg);
     let hash = cfg.stage_hash(StageDeps::ONLINE)?;
     let stage = Stage::new(run_dir, name, &hash);
     if !force && let Some(summary) = stage.finished_summary()? {
@@ -95,6 +131,7 @@ pub fn online_stage(
     };
     let mut online = cfg.online.clone();
     online.offline_align = align;
+    online.trainable = variant.trainable;
     let bar = progress_bar(
         online.rounds,
         &format!("{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"),
@@ -123,15 +160,16 @@ pub fn online_stage(
     if frames != 0 {
         anyhow::bail!("the online stage rendered {frames} frames; it must render none");
     }
-    let label = if align {
-        "Approx IL (offline + online through F̂_S, no rendering)"
-    } else {
-        "Approx IL w/o offline alignment"
+    let label = match (align, variant.trainable == cfg.online.trainable) {
+        (true, true) => "Approx IL (offline + online through F̂_S, no rendering)".to_owned(),
+        (false, true) => "Approx IL w/o offline alignment".to_owned(),
+        (_, false) => format!("Approx IL ({name})"),
     };
     let student = OnlineFiles::in_dir(&stage.dir).student;
-    let (report, eval_wall_s) = eval_student_to_dir(&model, label, &student, &stage.dir.join("eval"))?;
+    let (report, eval_wall_s) = eval_student_to_dir(&model, &label, &student, &stage.dir.join("eval"))?;
     let summary = OnlineSummary {
         offline_align: align,
+        trainable: variant.trainable,
         train_wall_s: out.wall_s,
         env_steps: out.env_steps,
         frames_rendered: frames,
@@ -140,4 +178,21 @@ pub fn online_stage(
     };
     stage.finish(&summary)?;
     Ok((stage.dir, summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trainable_parts_parse_and_name_their_stage() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/quick.toml");
+        let cfg = PipelineConfig::load(&path).unwrap();
+        assert_eq!(parse_trainable("biases"), Ok(Trainable::Biases));
+        assert!(parse_trainable("bias").unwrap_err().contains("last_layer"));
+        let name = |align, trainable| Variant { align, trainable }.stage_name(&cfg);
+        assert_eq!(name(true, cfg.online.trainable), "online");
+        assert_eq!(name(false, cfg.online.trainable), "online-no-align");
+        assert_eq!(name(true, Trainable::LastLayer), "online-last_layer");
+    }
 }

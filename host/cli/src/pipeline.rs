@@ -163,14 +163,22 @@ impl Stage {
         write_atomic(&self.dir.join(".done"), self.hash.as_bytes())
     }
 
-    /// The stage's `summary.json` when the stage finished for this config hash (`None` otherwise).
+    /// The stage's `summary.json` when the stage finished for this config hash (`None` otherwise, or
+    /// when the summary cannot be parsed).
     pub fn finished_summary<T: serde::de::DeserializeOwned>(&self) -> Result<Option<T>> {
         if !self.is_done() {
             return Ok(None);
         }
         let path = self.dir.join("summary.json");
         let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        Ok(Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?))
+        match serde_json::from_str(&text) {
+            Ok(summary) => Ok(Some(summary)),
+            Err(e) => {
+                // An older or damaged summary: the stage runs again rather than stopping the job.
+                tracing::warn!("{} is unreadable ({e}); running the stage again", path.display());
+                Ok(None)
+            }
+        }
     }
 
     /// Writes `summary.json` and marks the stage finished.

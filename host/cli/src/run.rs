@@ -63,7 +63,8 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     let plots = if use_real { "offline/eval" } else { "offline-no-real/eval" };
     methods.push(Method { stage: "offline", plots, report: offline.eval.clone(), wall_s: offline.eval_wall_s });
     let align = cfg.online.offline_align;
-    let (_, online) = crate::online_cmd::online_stage(&cfg, &run_dir, align, true, force)?;
+    let variant = crate::online_cmd::Variant { align, trainable: cfg.online.trainable };
+    let (_, online) = crate::online_cmd::online_stage(&cfg, &run_dir, variant, true, force)?;
     let plots = if align { "online/eval" } else { "online-no-align/eval" };
     methods.push(Method { stage: "online", plots, report: online.eval.clone(), wall_s: online.eval_wall_s });
     let mut baselines = Vec::new();
