@@ -6,11 +6,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use evpilot_learn::dagger::{self, Start};
-use evpilot_learn::eval::EvalReport;
 use evpilot_sim::EnvModel;
 use evpilot_sim::render::frames_rendered;
-use serde::{Deserialize, Serialize};
 
+use crate::online_cmd::OnlineTraining;
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, eval_student_to_dir, progress_bar};
 
 /// Where the baseline starts (command-line form of [`Start`]).
@@ -63,39 +62,12 @@ pub struct DaggerArgs {
     pub force: bool,
 }
 
-/// What a DAgger stage produced (`summary.json`).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct DaggerSummary {
-    /// Online training with rendering, s.
-    pub train_wall_s: f64,
-    /// Environment steps flown (each rendered).
-    pub env_steps: u64,
-    /// Frames rendered during training.
-    pub frames_rendered: u64,
-    /// Closed-loop evaluation, s.
-    pub eval_wall_s: f64,
-    /// The student on the test forests.
-    pub eval: EvalReport,
-}
-
 /// Runs `evpilot dagger`.
 pub fn run(args: &DaggerArgs) -> Result<()> {
     let cfg = PipelineConfig::load(&args.config)?;
     let run_dir = args.runs_dir.join(&cfg.name);
     let (dir, s) = dagger_stage(&cfg, &run_dir, args.from, args.force)?;
-    println!(
-        "{}: {} env steps in {:.1} s, {} frames rendered",
-        args.from.label(),
-        s.env_steps,
-        s.train_wall_s,
-        s.frames_rendered
-    );
-    for d in &s.eval.per_density {
-        println!(
-            "δ = {}: success {:.2}, mean velocity {:.2} m/s",
-            d.density_per_m2, d.success_rate, d.mean_velocity_mps
-        );
-    }
+    print!("{}", s.lines());
     println!("student: {}", dagger::student_path(&dir).display());
     Ok(())
 }
@@ -106,7 +78,7 @@ pub fn dagger_stage(
     run_dir: &Path,
     from: DaggerStart,
     force: bool,
-) -> Result<(PathBuf, DaggerSummary)> {
+) -> Result<(PathBuf, OnlineTraining)> {
     let name = from.stage();
     let hash = cfg.stage_hash(StageDeps::DAGGER)?;
     let stage = Stage::new(run_dir, name, &hash);
@@ -142,7 +114,7 @@ pub fn dagger_stage(
     let frames = frames_rendered() - frames_before;
     let (report, eval_wall_s) =
         eval_student_to_dir(&model, from.label(), &dagger::student_path(&stage.dir), &stage.dir.join("eval"))?;
-    let summary = DaggerSummary {
+    let summary = OnlineTraining {
         train_wall_s: out.wall_s,
         env_steps: out.env_steps,
         frames_rendered: frames,

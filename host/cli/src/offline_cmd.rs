@@ -73,12 +73,7 @@ fn summary_text(s: &OfflineSummary) -> String {
         "held-out ({} rows): action MSE event–teacher {:.4}, approx–teacher {:.4}, feature L1 event–approx {:.4}\n",
         h.rows, h.event_action_mse, h.approx_action_mse, h.feature_l1
     );
-    for d in &s.eval.per_density {
-        t.push_str(&format!(
-            "BC event student, δ = {}: success {:.2} ({} runs), mean velocity {:.2} m/s\n",
-            d.density_per_m2, d.success_rate, d.runs, d.mean_velocity_mps
-        ));
-    }
+    t.push_str(&format!("{}:\n{}", s.eval.policy, crate::teacher_cmd::summary_lines(&s.eval)));
     t.push_str(&format!(
         "time: real-world set {:.1} s, training {:.1} s, features {:.1} s, evaluation {:.1} s\n",
         s.real_wall_s, s.train_wall_s, s.features_wall_s, s.eval_wall_s

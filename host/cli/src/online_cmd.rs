@@ -39,23 +39,45 @@ pub struct OnlineArgs {
     pub force: bool,
 }
 
-/// What the online stage produced (`summary.json`).
+/// What an online training stage produced, approximate IL or a DAgger baseline.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OnlineTraining {
+    /// Online training, s.
+    pub train_wall_s: f64,
+    /// Environment steps flown online.
+    pub env_steps: u64,
+    /// Frames the renderer produced during online training (0 for approximate IL).
+    pub frames_rendered: u64,
+    /// Closed-loop evaluation, s.
+    pub eval_wall_s: f64,
+    /// The trained event student on the test forests (events rendered online).
+    pub eval: EvalReport,
+}
+
+impl OnlineTraining {
+    /// A few lines for the terminal.
+    pub fn lines(&self) -> String {
+        format!(
+            "{}: {} env steps in {:.1} s, {} frames rendered\n{}",
+            self.eval.policy,
+            self.env_steps,
+            self.train_wall_s,
+            self.frames_rendered,
+            crate::teacher_cmd::summary_lines(&self.eval)
+        )
+    }
+}
+
+/// What the approximate-IL stage produced (`summary.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct OnlineSummary {
     /// Whether the offline alignment update ran.
     pub offline_align: bool,
     /// The trained part of the shared decoder.
     pub trainable: Trainable,
-    /// Online training, s.
-    pub train_wall_s: f64,
-    /// Environment steps flown online.
-    pub env_steps: u64,
-    /// Frames the renderer produced during online training (0 by design).
-    pub frames_rendered: u64,
-    /// Closed-loop evaluation, s.
-    pub eval_wall_s: f64,
-    /// The fine-tuned event student on the test forests (events rendered online).
-    pub eval: EvalReport,
+    /// Times, steps, frames and the evaluation.
+    #[serde(flatten)]
+    pub training: OnlineTraining,
 }
 
 /// Runs `evpilot online`.
@@ -65,13 +87,7 @@ pub fn run(args: &OnlineArgs) -> Result<()> {
     let align = cfg.online.offline_align && !args.no_offline_align;
     let variant = Variant { align, trainable: args.trainable.unwrap_or(cfg.online.trainable) };
     let (dir, s) = online_stage(&cfg, &run_dir, variant, args.resume, args.force)?;
-    println!("online: {} env steps in {:.1} s, {} frames rendered", s.env_steps, s.train_wall_s, s.frames_rendered);
-    for d in &s.eval.per_density {
-        println!(
-            "{}, δ = {}: success {:.2} ({} runs), mean velocity {:.2} m/s",
-            s.eval.policy, d.density_per_m2, d.success_rate, d.runs, d.mean_velocity_mps
-        );
-    }
+    print!("{}", s.training.lines());
     println!("student: {}", OnlineFiles::in_dir(&dir).student.display());
     Ok(())
 }
@@ -170,11 +186,13 @@ pub fn online_stage(
     let summary = OnlineSummary {
         offline_align: align,
         trainable: variant.trainable,
-        train_wall_s: out.wall_s,
-        env_steps: out.env_steps,
-        frames_rendered: frames,
-        eval_wall_s,
-        eval: report,
+        training: OnlineTraining {
+            train_wall_s: out.wall_s,
+            env_steps: out.env_steps,
+            frames_rendered: frames,
+            eval_wall_s,
+            eval: report,
+        },
     };
     stage.finish(&summary)?;
     Ok((stage.dir, summary))

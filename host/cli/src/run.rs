@@ -24,9 +24,9 @@ use evpilot_sim::controller::HoverAndGo;
 use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
 use evpilot_sim::{EnvModel, Policy, Scenario};
 
-use crate::dagger_cmd::{DaggerStart, DaggerSummary};
+use crate::dagger_cmd::DaggerStart;
 use crate::offline_cmd::OfflineSummary;
-use crate::online_cmd::OnlineSummary;
+use crate::online_cmd::{OnlineSummary, OnlineTraining};
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
 use crate::teacher_cmd::teacher_stage;
 
@@ -66,7 +66,12 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     let variant = crate::online_cmd::Variant { align, trainable: cfg.online.trainable };
     let (_, online) = crate::online_cmd::online_stage(&cfg, &run_dir, variant, true, force)?;
     let plots = if align { "online/eval" } else { "online-no-align/eval" };
-    methods.push(Method { stage: "online", plots, report: online.eval.clone(), wall_s: online.eval_wall_s });
+    methods.push(Method {
+        stage: "online",
+        plots,
+        report: online.training.eval.clone(),
+        wall_s: online.training.eval_wall_s,
+    });
     let mut baselines = Vec::new();
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
         let (_, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, force)?;
@@ -164,7 +169,7 @@ fn report(
     dataset: (&evpilot_learn::dataset::Dataset, f64),
     stages: &Stages<'_>,
 ) -> String {
-    let (offline, online) = (stages.offline, stages.online);
+    let (offline, online) = (stages.offline, &stages.online.training);
     let mut r = String::new();
     let _ = writeln!(r, "# evpilot run `{}`\n\nConfig hash `{hash}`, seed {}.\n", cfg.name, cfg.seed);
     let _ = writeln!(r, "## Test forests (paper protocol)\n");
@@ -291,5 +296,5 @@ fn report(
 struct Stages<'a> {
     offline: &'a OfflineSummary,
     online: &'a OnlineSummary,
-    baselines: &'a [(DaggerStart, DaggerSummary)],
+    baselines: &'a [(DaggerStart, OnlineTraining)],
 }

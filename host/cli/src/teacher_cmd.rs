@@ -165,7 +165,8 @@ fn eval_bar(runs: usize) -> ProgressBar {
     crate::pipeline::progress_bar(runs, "eval {bar:30} {pos}/{len} runs [{elapsed}]")
 }
 
-fn summary_lines(r: &eval::EvalReport) -> String {
+/// One line per density: success, runs, mean velocity, crash causes.
+pub fn summary_lines(r: &eval::EvalReport) -> String {
     r.per_density
         .iter()
         .map(|s| {
