@@ -30,7 +30,7 @@ use crate::adam::Adam;
 use crate::checkpoint::Checkpoint;
 use crate::dataset::Dataset;
 use crate::error::LearnError;
-use crate::sequences::{EventSequences, gather, keep_mask};
+use crate::sequences::{EventSequences, gather, gather_rows, keep_mask};
 use crate::sgdr::Schedule;
 use crate::student::StudentConfig;
 use crate::student_model::{MapScales, Student, StudentShapes};
@@ -385,7 +385,7 @@ pub(crate) fn sim_update(
     for t in cfg.burn_in_steps..cfg.window() {
         let rows = rows_at(&starts, t);
         let x = sim.event_batch(&rows, student.cfg.event_clip, dev);
-        let obs = student.obs_tensor(gather_vec(&labels.obs, labels.obs_dim, &rows));
+        let obs = student.obs_tensor(gather_rows(&labels.obs, labels.obs_dim, &rows));
         let teacher = gather(&labels.action, 4, &rows, dev);
         let h = nets.encoder.forward_t(&x, &mut state, true);
         let a = nets.decoder.forward(&h, &obs);
@@ -408,17 +408,6 @@ pub(crate) fn sim_update(
     let norm = opt.clip_grad_norm(cfg.max_grad_norm);
     opt.step(lr);
     Ok([bc.double_value(&[]), aux.double_value(&[]), feat.double_value(&[]), act.double_value(&[]), norm])
-}
-
-/// [`gather`] into a plain vector (for normalisation before the tensor is made).
-fn gather_vec(data: &[f32], dim: usize, rows: &[Option<usize>]) -> Vec<f32> {
-    let mut out = vec![0.0f32; rows.len() * dim];
-    for (dst, row) in out.chunks_exact_mut(dim).zip(rows) {
-        if let Some(r) = *row {
-            dst.copy_from_slice(&data[r * dim..(r + 1) * dim]);
-        }
-    }
-    out
 }
 
 /// What [`walk`] calls at every tick with the lanes' rows and their h_S.
@@ -454,7 +443,7 @@ pub fn holdout_metrics(student: &Student, hold: &EventSequences, lanes: usize) -
         let valid: Vec<f32> = rows.iter().map(|r| f32::from(u8::from(r.is_some()))).collect();
         let valid = Tensor::from_slice(&valid).to_device(dev).view([-1, 1]);
         n_rows += rows.iter().flatten().count();
-        let obs = student.obs_tensor(gather_vec(&labels.obs, labels.obs_dim, rows));
+        let obs = student.obs_tensor(gather_rows(&labels.obs, labels.obs_dim, rows));
         let teacher = gather(&labels.action, 4, rows, dev);
         let dmap = gather(&labels.distance_map, labels.distance_bins, rows, dev) / student.scales.distance_m;
         let band = gather(&hold.band_map, hold.band_len, rows, dev) / student.scales.band_m;

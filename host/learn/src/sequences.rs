@@ -160,13 +160,18 @@ impl EventSequences {
 /// Rows `rows` of the row-major `data` with `dim` values per row as a `[B, dim]` float tensor
 /// (`None` = zeros).
 pub fn gather(data: &[f32], dim: usize, rows: &[Option<usize>], device: Device) -> Tensor {
+    Tensor::from_slice(&gather_rows(data, dim, rows)).view([rows.len() as i64, dim as i64]).to_device(device)
+}
+
+/// Rows `rows` of the row-major `data` with `dim` values per row, concatenated (`None` = zeros).
+pub fn gather_rows(data: &[f32], dim: usize, rows: &[Option<usize>]) -> Vec<f32> {
     let mut out = vec![0.0f32; rows.len() * dim];
     for (dst, row) in out.chunks_exact_mut(dim).zip(rows) {
         if let Some(r) = *row {
             dst.copy_from_slice(&data[r * dim..(r + 1) * dim]);
         }
     }
-    Tensor::from_slice(&out).view([rows.len() as i64, dim as i64]).to_device(device)
+    out
 }
 
 /// `[B]` floats: 1 where the lane continues its sequence, 0 where it starts one (or is padding).
