@@ -44,7 +44,8 @@ pub fn unhex(s: &str) -> Vec<u8> {
 
 /// The student's shape in miniature: an event branch (GAP of a feature map) and a vector branch
 /// (FC of command + previous action), concatenated and fused by an FC into a 4-value action with
-/// TFLite's tanh output quantisation (1/128, 0). Returns the blob and the two weight matrices.
+/// TFLite's tanh output quantisation (1/128, 0); events clipped at 5 and the vector normalised per
+/// element (`(x − 0.1 i) · (1 + 0.5 i)`, clip 2). Returns the blob and the two weight matrices.
 pub fn student_like() -> (Vec<u8>, Vec<i8>, Vec<i8>) {
     let mut b = BlobBuilder::new(2);
     let events = b.activation([2, 2, 3], 0.1, 0);
@@ -66,5 +67,8 @@ pub fn student_like() -> (Vec<u8>, Vec<i8>, Vec<i8>) {
     let (tw_h, tb_h) = (b.weights(&[4, 8], &w_h), b.bias(&[10, -10, 0, 5]));
     let tq_h = b.requant(&[Requant::from_real(0.1 * 0.02 / (1.0 / 128.0)).unwrap_or_else(|e| panic!("{e:?}")); 4]);
     b.op(OpCode::FullyConnected, (-128, 127), &[fused_in, tw_h, tb_h, tq_h], action, [0; 8]);
+    b.normalise_input(events, &[(0.0, 1.0, 5.0)]);
+    let norms: Vec<(f32, f32, f32)> = (0..7).map(|i| (0.1 * i as f32, 1.0 + 0.5 * i as f32, 2.0)).collect();
+    b.normalise_input(vector, &norms);
     (b.finish(&[events, vector], action).unwrap_or_else(|e| panic!("{e:?}")), w_v, w_h)
 }

@@ -116,10 +116,10 @@ fn every_single_byte_error_and_truncation_is_rejected() {
         assert!(Blob::parse(&n.blob[..len]).is_err(), "truncated to {len} accepted");
     }
     let mut bad = n.blob.clone();
-    bad[8] = 2;
+    bad[8] = 1;
     let crc = evpilot_core::blob::crc32(&bad[16..]);
     bad[12..16].copy_from_slice(&crc.to_le_bytes());
-    assert_eq!(Blob::parse(&bad).unwrap_err(), BlobError::Version(2));
+    assert_eq!(Blob::parse(&bad).unwrap_err(), BlobError::Version(1), "version 1 blobs have no norms or state");
 }
 
 proptest! {
@@ -234,16 +234,23 @@ fn the_policy_step_quantises_its_inputs_and_scales_its_action() {
     let counts: Vec<u16> = (0..12).map(|i| (i * 3) % 7).collect();
     let (cmd, prev) = ([1.0f32, -0.5, 0.25], [0.1f32, -0.2, 0.3, -0.4]);
 
-    // By hand: counts / 0.1 (clip 5), vector / 0.05, rounded half away from zero.
+    // By hand: counts clipped at 5 (the blob's event normalisation) / 0.1; the vector normalised per
+    // element ((x − 0.1 i) · (1 + 0.5 i), clip 2) / 0.05; rounded half away from zero.
     let ev_q: Vec<i8> = counts.iter().map(|&c| (f32::from(c.min(5)) / 0.1).round() as i8).collect();
-    let vec_q: Vec<i8> = cmd.iter().chain(&prev).map(|&x| (x / 0.05).round() as i8).collect();
+    let vec_q: Vec<i8> = cmd
+        .iter()
+        .chain(&prev)
+        .enumerate()
+        .map(|(i, &x)| (((x - 0.1 * i as f32) * (1.0 + 0.5 * i as f32)).clamp(-2.0, 2.0) / 0.05).round() as i8)
+        .collect();
+    assert!(vec_q.contains(&-40), "the clip is exercised: {vec_q:?}");
     let mut arena = vec![0i8; blob.arena_len];
     let mut out = [0i8; 4];
     blob.run(&mut arena, &[&ev_q, &vec_q], &mut out).unwrap();
     let want: [f32; 4] = out.map(|q| f32::from(q) / 128.0);
 
     let mut arena = vec![0i8; blob.arena_len];
-    let mut policy = Policy::new(blob.clone(), &mut arena, scaling, 5).unwrap();
+    let mut policy = Policy::new(blob.clone(), &mut arena, scaling).unwrap();
     let mut scratch = vec![0i8; 12];
     let (action, command) = policy.step(&counts, &mut scratch, cmd, prev, &[]).unwrap();
     assert_eq!(action, want);
@@ -252,5 +259,75 @@ fn the_policy_step_quantises_its_inputs_and_scales_its_action() {
     assert_eq!(policy.step(&counts, &mut scratch, cmd, prev, &[1.0]), Err(PolicyError::Shape));
     let single = net().blob;
     let mut arena2 = vec![0i8; Blob::parse(&single).unwrap().arena_len];
-    assert!(matches!(Policy::new(Blob::parse(&single).unwrap(), &mut arena2, scaling, 5), Err(PolicyError::Shape)));
+    assert!(matches!(Policy::new(Blob::parse(&single).unwrap(), &mut arena2, scaling), Err(PolicyError::Shape)));
+}
+
+/// `y_t = x_t + 0.5 · s_t` and `s_{t+1} = y_t` on a 1×1×4 tensor, with the state written by a copy and
+/// a per-channel gain applied to it first; returns the blob and the state tensor id.
+fn recurrent() -> (Vec<u8>, u32) {
+    let mut b = BlobBuilder::new(3);
+    let x = b.activation([1, 1, 4], 0.05, 0);
+    let s = b.state([1, 1, 4], 0.05, 0);
+    let gain = b.activation([1, 1, 4], 1.0 / 128.0, 0);
+    let gained = b.activation([1, 1, 4], 0.05, 0);
+    let y = b.activation([1, 1, 4], 0.05, 0);
+    let copy = b.activation([1, 1, 4], 0.05, 0);
+    let one = |m: f64| Requant::from_real(m).unwrap();
+    // gain = 0.5 from the constant-free path: tanh LUT of x is not needed; a LUT maps every x to 64.
+    let tl = b.lut(&[64i8; 256]);
+    b.op(OpCode::Lut, (-128, 127), &[x, tl], gain, [0; 8]);
+    let tq = b.requant(&[one(0.05 / 128.0 / 0.05)]);
+    b.op(OpCode::Mul, (-128, 127), &[s, gain, tq], gained, [0; 8]);
+    let unit = one(1.0 / f64::from(1u32 << kernels::ADD_LEFT_SHIFT));
+    let tq_add = b.requant(&[unit, unit]);
+    b.op(OpCode::Add, (-128, 127), &[x, gained, tq_add], y, [0; 8]);
+    b.op(OpCode::Copy, (-128, 127), &[y], s, [0; 8]);
+    b.op(OpCode::Copy, (-128, 127), &[y], copy, [0; 8]);
+    (b.finish(&[x], copy).unwrap(), s)
+}
+
+#[test]
+fn recurrent_state_persists_between_runs_until_reset() {
+    let (bytes, _) = recurrent();
+    let blob = Blob::parse(&bytes).unwrap();
+    let mut arena = vec![0x55i8; blob.arena_len];
+    blob.reset_state(&mut arena);
+    let x = [20i8, -20, 7, 0];
+    let mut y = [0i8; 4];
+    let mut expect = [0i32; 4];
+    for step in 0..4 {
+        blob.run(&mut arena, &[&x], &mut y).unwrap();
+        // y = x + round(0.5 · s), rounded half toward +∞ (the core's rule).
+        expect = std::array::from_fn(|c| i32::from(x[c]) + (expect[c] + 1).div_euclid(2));
+        assert_eq!(y.map(i32::from), expect, "step {step}");
+    }
+    blob.reset_state(&mut arena);
+    blob.run(&mut arena, &[&x], &mut y).unwrap();
+    assert_eq!(y, x, "a reset state contributes nothing");
+}
+
+#[test]
+fn the_memory_plan_reuses_dead_space_but_never_the_state_region() {
+    let n = net();
+    let blob = Blob::parse(&n.blob).unwrap();
+    // Bump allocation would need 192 + 96 + 96 + 8 + 8 bytes (8-aligned); h1 dies once the LUT has read
+    // it, so the average pool's output can reuse its bytes, and x dies after the conv.
+    assert!(blob.arena_len < 192 + 96 + 96 + 8 + 8, "arena {} bytes", blob.arena_len);
+    assert!(blob.arena_len >= 192 + 96, "the conv's input and output are alive together");
+
+    let (bytes, s) = recurrent();
+    let blob = Blob::parse(&bytes).unwrap();
+    let state = blob.tensor(s).unwrap();
+    for id in (0..blob.n_tensors() as u32).filter(|&i| i != s) {
+        let t = blob.tensor(id).unwrap();
+        if t.in_arena() {
+            assert!(t.offset + t.len <= state.offset || state.offset + state.len <= t.offset, "tensor {id} overlaps");
+        }
+    }
+    // Moving an activation onto the state region is refused, as is a copy that changes quantisation.
+    let tensors = u32::from_le_bytes(bytes[40..44].try_into().unwrap()) as usize;
+    let moved = edited(&bytes, tensors + 32 * 2 + 12, &state.offset.to_le_bytes());
+    assert_eq!(Blob::parse(&moved).unwrap_err(), BlobError::Buffers);
+    let requantised = edited(&bytes, tensors + 32 * 5 + 20, &0.1f32.to_bits().to_le_bytes());
+    assert!(matches!(Blob::parse(&requantised).unwrap_err(), BlobError::Op(_)));
 }

@@ -127,8 +127,7 @@ fn hot_paths_do_not_allocate() {
     let (bytes, _, _) = evpilot_tests::student_like();
     let blob = evpilot_core::blob::Blob::parse(&bytes).unwrap_or_else(|e| panic!("{e:?}"));
     let mut arena = vec![0i8; blob.arena_len];
-    let mut policy =
-        evpilot_core::policy::Policy::new(blob, &mut arena, scaling, 5).unwrap_or_else(|e| panic!("{e:?}"));
+    let mut policy = evpilot_core::policy::Policy::new(blob, &mut arena, scaling).unwrap_or_else(|e| panic!("{e:?}"));
     let counts = [3u16; 12];
     let mut scratch = [0i8; 12];
     let mut last = None;

@@ -1,7 +1,8 @@
 //! The weight blob: a versioned, little-endian, CRC-checked file holding a quantised network — tensor
-//! table, op list with shapes, constants (weights, biases, requantisation tables, LUTs) and a static
-//! memory plan (every activation's offset in one caller-provided arena) — and the interpreter that
-//! runs it with the int8 kernels of [`crate::kernels`]. Layout in `docs/formats.md`.
+//! table, op list with shapes, constants (weights, biases, requantisation tables, LUTs, input
+//! normalisations) and a static memory plan (every activation's offset in one caller-provided arena,
+//! recurrent state in regions no other tensor uses) — and the interpreter that runs it with the int8
+//! kernels of [`crate::kernels`]. Layout in `docs/formats.md`.
 //!
 //! [`Blob::parse`] validates everything before anything runs: magic, version, length, CRC-32, every
 //! section, tensor and op (kinds, shapes, offsets inside their section or the arena, inputs not
@@ -18,9 +19,9 @@ use crate::quant::Requant;
 /// File magic.
 pub const MAGIC: [u8; 8] = *b"EVPBLOB\0";
 /// Format version this parser reads.
-pub const VERSION: u32 = 1;
-/// Header length, bytes (the fixed header and the input-id table).
-pub const HEADER_LEN: usize = 80;
+pub const VERSION: u32 = 2;
+/// Header length, bytes (the fixed header, the input-id table and the input-normalisation table).
+pub const HEADER_LEN: usize = 96;
 /// Most network inputs (e.g. the event stack and the vector of command, previous action and state).
 pub const MAX_INPUTS: usize = 4;
 /// Tensor record length, bytes.
@@ -75,6 +76,12 @@ pub enum TensorKind {
     Requant,
     /// A 256-entry int8 lookup table.
     Lut,
+    /// Int8 recurrent state in the arena: kept between runs, reset to its zero point by
+    /// [`Blob::reset_state`]; ops read it like an activation.
+    State,
+    /// An input normalisation: `f32` triples `(offset, gain, clip)`, one per input element or one for
+    /// all (`dims [n, 3]`).
+    InputNorm,
 }
 
 impl TensorKind {
@@ -85,6 +92,8 @@ impl TensorKind {
             2 => Self::ConstI32,
             3 => Self::Requant,
             4 => Self::Lut,
+            5 => Self::State,
+            6 => Self::InputNorm,
             _ => return None,
         })
     }
@@ -92,8 +101,8 @@ impl TensorKind {
     /// Bytes per element.
     pub fn elem_bytes(self) -> usize {
         match self {
-            Self::Activation | Self::ConstI8 | Self::Lut => 1,
-            Self::ConstI32 => 4,
+            Self::Activation | Self::ConstI8 | Self::Lut | Self::State => 1,
+            Self::ConstI32 | Self::InputNorm => 4,
             Self::Requant => 8,
         }
     }
@@ -129,6 +138,38 @@ impl Tensor {
     fn hwc(&self) -> [usize; 3] {
         [usize::from(self.dims[0]), usize::from(self.dims[1]), usize::from(self.dims[2])]
     }
+
+    /// Whether the tensor lives in the arena (an activation or recurrent state).
+    pub fn in_arena(&self) -> bool {
+        matches!(self.kind, TensorKind::Activation | TensorKind::State)
+    }
+
+    fn disjoint(&self, other: &Tensor) -> bool {
+        self.range().end <= other.range().start || other.range().end <= self.range().start
+    }
+}
+
+/// The normalisation of one network input: element `i` of the real input `x` enters the network as
+/// `clamp((x − offset_i) · gain_i, −clip_i, clip_i)`, then quantised with the input tensor's scale and
+/// zero point.
+#[derive(Clone, Copy, Debug)]
+pub struct InputNorm<'a> {
+    triples: &'a [u8],
+}
+
+impl InputNorm<'_> {
+    /// The normalised value of `x` at element `i` (the identity when the blob has no normalisation
+    /// for this input).
+    pub fn apply(&self, i: usize, x: f32) -> f32 {
+        let n = self.triples.len() / 12;
+        if n == 0 {
+            return x;
+        }
+        let at = 12 * if n == 1 { 0 } else { i % n };
+        let f = |k: usize| u32_at(self.triples, at + 4 * k).map_or(0.0, f32::from_bits);
+        let (offset, gain, clip) = (f(0), f(1), f(2));
+        ((x - offset) * gain).clamp(-clip, clip)
+    }
 }
 
 /// Op codes.
@@ -148,6 +189,8 @@ pub enum OpCode {
     Lut,
     /// Channel concatenation `inputs = [a, b, requant(a, b; 2 entries, pre-scaled by 2^-20)]`.
     Concat,
+    /// Copy `inputs = [x]` into an output of the same shape and quantisation (writes recurrent state).
+    Copy,
 }
 
 impl OpCode {
@@ -160,6 +203,7 @@ impl OpCode {
             5 => Self::GlobalAvgPool,
             6 => Self::Lut,
             7 => Self::Concat,
+            8 => Self::Copy,
             _ => return None,
         })
     }
@@ -211,6 +255,8 @@ pub struct Blob<'a> {
     pub n_inputs: usize,
     /// Network input tensor ids (the first `n_inputs`).
     pub inputs: [u32; MAX_INPUTS],
+    /// Normalisation tensor id of each input (`u32::MAX`: none).
+    pub input_norms: [u32; MAX_INPUTS],
     /// Network output tensor id.
     pub output: u32,
 }
@@ -260,6 +306,7 @@ impl<'a> Blob<'a> {
             data: data_off..data_off + data_len,
             n_inputs: field(56)? as usize,
             inputs: core::array::from_fn(|k| u32_at(bytes, 64 + 4 * k).unwrap_or(u32::MAX)),
+            input_norms: core::array::from_fn(|k| u32_at(bytes, 80 + 4 * k).unwrap_or(u32::MAX)),
             output: field(60)?,
         };
         if !(1..=MAX_INPUTS).contains(&blob.n_inputs) {
@@ -278,6 +325,26 @@ impl<'a> Blob<'a> {
         });
         if ins.iter().any(|&id| activation(id).is_none()) || activation(blob.output).is_none() || !disjoint {
             return Err(BlobError::Io);
+        }
+        for (k, &id) in blob.input_norms.iter().enumerate() {
+            let len = |t: Tensor| t.elems() / 3;
+            let fits = match (id, blob.tensor(blob.inputs[k]).filter(|_| k < blob.n_inputs)) {
+                (u32::MAX, _) => true,
+                (id, Some(x)) => blob
+                    .tensor(id)
+                    .filter(|t| t.kind == TensorKind::InputNorm && t.dims[1] == 3)
+                    .is_some_and(|t| len(t) == 1 || len(t) == x.elems()),
+                _ => false,
+            };
+            if !fits {
+                return Err(BlobError::Io);
+            }
+        }
+        for s in (0..n_tensors as u32).filter_map(|i| blob.tensor(i)).filter(|t| t.kind == TensorKind::State) {
+            let mut shared = (0..n_tensors as u32).filter_map(|i| blob.tensor(i)).filter(|t| t.in_arena() && *t != s);
+            if shared.any(|t| !t.disjoint(&s)) {
+                return Err(BlobError::Buffers);
+            }
         }
         for i in 0..n_ops {
             blob.validate_op(i)?;
@@ -336,11 +403,13 @@ impl<'a> Blob<'a> {
         }
         let end = (t.offset as usize).checked_add(t.len as usize).ok_or(bad)?;
         let fits = match t.kind {
-            TensorKind::Activation => end <= self.arena_len && t.scale.is_finite() && t.scale > 0.0 && t.dims[3] == 1,
+            TensorKind::Activation | TensorKind::State => {
+                end <= self.arena_len && t.scale.is_finite() && t.scale > 0.0 && t.dims[3] == 1
+            }
             TensorKind::Lut => t.len == 256 && end <= self.data.len(),
             _ => end <= self.data.len(),
         };
-        if !fits || !(-128..=127).contains(&t.zero_point) && t.kind == TensorKind::Activation {
+        if !fits || !(-128..=127).contains(&t.zero_point) && t.in_arena() {
             return Err(bad);
         }
         Ok(())
@@ -355,7 +424,8 @@ impl<'a> Blob<'a> {
         let bad = BlobError::Op(i as u32);
         let op = self.op(i).ok_or(bad)?;
         let get = |k: usize, kind: TensorKind| self.tensor(op.inputs[k]).filter(|t| t.kind == kind).ok_or(bad);
-        let out = self.tensor(op.output).filter(|t| t.kind == TensorKind::Activation).ok_or(bad)?;
+        let arena = |k: usize| self.tensor(op.inputs[k]).filter(Tensor::in_arena).ok_or(bad);
+        let out = self.tensor(op.output).filter(Tensor::in_arena).ok_or(bad)?;
         if op.act_min > op.act_max {
             return Err(bad);
         }
@@ -367,8 +437,8 @@ impl<'a> Blob<'a> {
                 (Requant::MIN_SHIFT..=Requant::MAX_SHIFT).contains(&shift)
             })
         };
-        let x = get(0, TensorKind::Activation)?;
-        let disjoint = |a: &Tensor| a.range().end <= out.range().start || out.range().end <= a.range().start;
+        let x = arena(0)?;
+        let disjoint = |a: &Tensor| a.disjoint(&out);
         if !disjoint(&x) {
             return Err(bad);
         }
@@ -388,9 +458,11 @@ impl<'a> Blob<'a> {
                 shapes && b.elems() == oc && requant_entries(&rq) == oc && oc <= MAX_CHANNELS && valid_requant(&rq)
             }
             OpCode::Add | OpCode::Mul => {
-                let (b, rq) = (get(1, TensorKind::Activation)?, get(2, TensorKind::Requant)?);
+                let (b, rq) = (arena(1)?, get(2, TensorKind::Requant)?);
                 let entries = if op.code == OpCode::Add { 2 } else { 1 };
-                b.dims == x.dims
+                // Mul also scales every pixel's channels by one `[1, 1, c]` vector (squeeze-excite).
+                let per_channel = op.code == OpCode::Mul && b.dims == [1, 1, x.dims[2], 1];
+                (b.dims == x.dims || per_channel)
                     && out.dims == x.dims
                     && disjoint(&b)
                     && requant_entries(&rq) == entries
@@ -402,7 +474,7 @@ impl<'a> Blob<'a> {
             }
             OpCode::Lut => get(1, TensorKind::Lut).is_ok() && out.dims == x.dims,
             OpCode::Concat => {
-                let (b, rq) = (get(1, TensorKind::Activation)?, get(2, TensorKind::Requant)?);
+                let (b, rq) = (arena(1)?, get(2, TensorKind::Requant)?);
                 let channels = usize::from(x.dims[2]) + usize::from(b.dims[2]);
                 x.dims[..2] == b.dims[..2]
                     && out.dims[..2] == x.dims[..2]
@@ -411,6 +483,7 @@ impl<'a> Blob<'a> {
                     && requant_entries(&rq) == 2
                     && valid_requant(&rq)
             }
+            OpCode::Copy => out.dims == x.dims && out.scale == x.scale && out.zero_point == x.zero_point,
         };
         if ok { Ok(()) } else { Err(bad) }
     }
@@ -445,6 +518,25 @@ impl<'a> Blob<'a> {
         ok.then_some(c)
     }
 
+    /// The normalisation of network input `k`.
+    pub fn input_norm(&self, k: usize) -> InputNorm<'a> {
+        let t = self.input_norms.get(k).and_then(|&id| self.tensor(id)).filter(|t| t.kind == TensorKind::InputNorm);
+        InputNorm { triples: t.map_or(&[], |t| self.const_bytes(&t)) }
+    }
+
+    /// Sets every recurrent state tensor in `arena` to its zero point (real value 0): the start of a
+    /// sequence. Does nothing on an arena of the wrong length.
+    pub fn reset_state(&self, arena: &mut [i8]) {
+        if arena.len() != self.arena_len {
+            return;
+        }
+        for t in (0..self.n_tensors as u32).filter_map(|i| self.tensor(i)).filter(|t| t.kind == TensorKind::State) {
+            if let Some(region) = arena.get_mut(t.range()) {
+                region.fill(t.zero_point as i8);
+            }
+        }
+    }
+
     /// Multiply-accumulates of one inference.
     pub fn macs(&self) -> usize {
         (0..self.n_ops)
@@ -461,7 +553,8 @@ impl<'a> Blob<'a> {
     }
 
     /// Runs the network: `inputs[k]` into input tensor `k`, every op in order over `arena` (length
-    /// [`Blob::arena_len`]), the output tensor into `output`.
+    /// [`Blob::arena_len`]), the output tensor into `output`. Recurrent state is read from and left in
+    /// `arena`, so consecutive runs over the same arena are consecutive time steps.
     pub fn run(&self, arena: &mut [i8], inputs: &[&[i8]], output: &mut [i8]) -> Result<(), BlobError> {
         let out = self.tensor(self.output).ok_or(BlobError::Io)?;
         if arena.len() != self.arena_len || inputs.len() != self.n_inputs || output.len() != out.len as usize {
@@ -569,6 +662,10 @@ impl<'a> Blob<'a> {
                     (read(b.range())?, usize::from(b.dims[2]), Operand { zero_point: b.zero_point, requant: rq[1] }),
                 ];
                 kernels::concat_channels(&parts, pixels, out_t.zero_point, out).ok()
+            }
+            OpCode::Copy => {
+                out.copy_from_slice(read(t(0)?.range())?);
+                Some(())
             }
             OpCode::Lut => {
                 let (x, l) = (t(0)?, t(1)?);

@@ -187,7 +187,8 @@ pub fn add(a: &[i8], qa: Operand, b: &[i8], qb: Operand, output_zp: i32, out: &m
     Ok(())
 }
 
-/// Element-wise `out = a · b` in real terms; `requant` is `s_a · s_b / s_out`.
+/// Element-wise `out = a · b` in real terms; `requant` is `s_a · s_b / s_out`. `b` may also be one
+/// value per channel of an HWC `a` (`a.len()` a multiple of `b.len()`): every pixel is scaled by it.
 pub fn mul(
     a: &[i8],
     a_zp: i32,
@@ -197,9 +198,9 @@ pub fn mul(
     output_zp: i32,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
-    check(a.len() == out.len() && b.len() == out.len(), "operand length")?;
+    check(a.len() == out.len() && !b.is_empty() && a.len().is_multiple_of(b.len()), "operand length")?;
     check(zero_point_ok(a_zp) && zero_point_ok(b_zp) && zero_point_ok(output_zp), "zero point")?;
-    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b.iter().cycle()) {
         let acc = (i32::from(x) - a_zp) * (i32::from(y) - b_zp);
         *o = to_i8(requant, acc, output_zp, -128, 127);
     }
@@ -428,6 +429,16 @@ mod tests {
             let r = f64::from(i32::from(a[i]) - 2) * sa * f64::from(i32::from(b[i]) + 3) * sb;
             assert!((i32::from(out[i]) - i32::from(quantise(r, so_mul, 0))).abs() <= 1);
         }
+        // Per-channel: 16 pixels of 4 channels, each channel scaled by b[c].
+        mul(&a, 2, &b[..4], -3, Requant::from_real(sa * sb / so_mul).unwrap(), 0, &mut out).unwrap();
+        for i in 0..64 {
+            let r = f64::from(i32::from(a[i]) - 2) * sa * f64::from(i32::from(b[i % 4]) + 3) * sb;
+            assert!((i32::from(out[i]) - i32::from(quantise(r, so_mul, 0))).abs() <= 1);
+        }
+        assert_eq!(
+            mul(&a, 0, &b[..5], 0, Requant::from_real(0.1).unwrap(), 0, &mut out),
+            Err(KernelError { what: "operand length" })
+        );
         // 4×4×4 average pool.
         let mut pooled = [0i8; 4];
         global_avg_pool(&a, [4, 4, 4], 2, Requant::from_real(sa / (so * 16.0)).unwrap(), 0, &mut pooled).unwrap();

@@ -2,12 +2,17 @@
 //! inputs of the blob → action in [-1, 1]⁴ → collective thrust + body rates, with no allocation.
 //!
 //! **Input contract** (the trainer must build its float inputs the same way):
-//! - input 0, the event stack: the HWC `u16` counts of [`crate::event_stack`], each clipped to
-//!   `count_clip` and used as a real value (events), quantised with the tensor's scale/zero point;
+//! - input 0, the event stack: the HWC `u16` counts of [`crate::event_stack`] as real values;
 //! - input 1, the vector: `[command velocity in the body frame (m/s) ×3, previous action ×4,
-//!   optional state …]` as real values, quantised likewise;
+//!   optional state …]` as real values;
+//! - each input goes through the blob's normalisation of that input ([`crate::blob::InputNorm`]:
+//!   offset, gain, clip per element — the event clip and the trainer's observation normalisation),
+//!   then is quantised with the tensor's scale and zero point (round half away from zero, saturate);
 //! - output: the action as an int8 tensor whose real value is in [-1, 1] (tanh head, TFLite's fixed
 //!   (1/128, 0)), mapped through [`ActionScaling`].
+//!
+//! Recurrent state (the ConvGRUs) lives in the arena between steps; [`Policy::reset`] starts a new
+//! sequence.
 
 use crate::action::{ActionScaling, CtbrCommand};
 use crate::blob::{Blob, BlobError, Tensor};
@@ -34,7 +39,6 @@ pub struct Policy<'a> {
     vector: Tensor,
     output: Tensor,
     scaling: ActionScaling,
-    count_clip: u16,
 }
 
 fn quantize(t: &Tensor, x: f32) -> i8 {
@@ -47,13 +51,8 @@ fn quantize(t: &Tensor, x: f32) -> i8 {
 
 impl<'a> Policy<'a> {
     /// A policy over `blob` (two inputs: event stack, vector; a 4-value output) using `arena` (length
-    /// `blob.arena_len`), clipping counts at `count_clip`.
-    pub fn new(
-        blob: Blob<'a>,
-        arena: &'a mut [i8],
-        scaling: ActionScaling,
-        count_clip: u16,
-    ) -> Result<Self, PolicyError> {
+    /// `blob.arena_len`), with its recurrent state reset.
+    pub fn new(blob: Blob<'a>, arena: &'a mut [i8], scaling: ActionScaling) -> Result<Self, PolicyError> {
         let (events, vector, output) =
             match (blob.tensor(blob.inputs[0]), blob.tensor(blob.inputs[1]), blob.tensor(blob.output)) {
                 (Some(e), Some(v), Some(o)) if blob.n_inputs == 2 && o.len == 4 && v.len as usize <= MAX_VECTOR => {
@@ -64,7 +63,13 @@ impl<'a> Policy<'a> {
         if arena.len() != blob.arena_len {
             return Err(PolicyError::Blob(BlobError::Buffers));
         }
-        Ok(Self { blob, arena, events, vector, output, scaling, count_clip })
+        blob.reset_state(arena);
+        Ok(Self { blob, arena, events, vector, output, scaling })
+    }
+
+    /// Starts a new sequence: every recurrent state back to zero.
+    pub fn reset(&mut self) {
+        self.blob.reset_state(self.arena);
     }
 
     /// Length of the vector input.
@@ -89,16 +94,18 @@ impl<'a> Policy<'a> {
         if 7 + state.len() != self.vector_len() {
             return Err(PolicyError::Shape);
         }
-        for (q, &c) in events_q.iter_mut().zip(counts) {
-            *q = quantize(&self.events, f32::from(c.min(self.count_clip)));
+        let norm = self.blob.input_norm(0);
+        for (i, (q, &c)) in events_q.iter_mut().zip(counts).enumerate() {
+            *q = quantize(&self.events, norm.apply(i, f32::from(c)));
         }
         let mut vec_q = [0i8; MAX_VECTOR];
         let values = cmd_body_mps.iter().chain(&prev_action).chain(state);
-        for (q, &x) in vec_q.iter_mut().zip(values) {
+        let norm = self.blob.input_norm(1);
+        for (i, (q, &x)) in vec_q.iter_mut().zip(values).enumerate() {
             if !x.is_finite() {
                 return Err(PolicyError::NonFinite);
             }
-            *q = quantize(&self.vector, x);
+            *q = quantize(&self.vector, norm.apply(i, x));
         }
         let mut out = [0i8; 4];
         let n = self.vector_len();
