@@ -3,6 +3,8 @@
 //! libtorch (weights arrive as safetensors) and never writes a blob the core's parser would reject.
 
 pub mod blob_writer;
+pub mod graph;
+pub mod lower;
 pub mod quantize;
 
 pub use blob_writer::{BlobBuilder, BlobWriteError};

@@ -86,6 +86,8 @@ pub enum Activation {
     Tanh,
     /// `x · sigmoid(x)`, output quantisation from calibration.
     Silu,
+    /// `1 − x` (a ConvGRU's `1 − z` from the sigmoid gate), output quantisation as sigmoid's.
+    OneMinus,
 }
 
 impl Activation {
@@ -96,16 +98,23 @@ impl Activation {
             Self::Sigmoid => sig(x),
             Self::Tanh => x.tanh(),
             Self::Silu => x * sig(x),
+            Self::OneMinus => 1.0 - x,
         }
     }
 
-    /// The output quantisation: TFLite's fixed conventions for sigmoid and tanh, `calibrated` for SiLU.
-    pub fn output_quant(self, calibrated: ActQuant) -> ActQuant {
+    /// The fixed output quantisation: TFLite's conventions for sigmoid (and `1 − x` of a gate) and
+    /// tanh; `None` for SiLU, whose output is calibrated.
+    pub fn fixed_output_quant(self) -> Option<ActQuant> {
         match self {
-            Self::Sigmoid => ActQuant { scale: 1.0 / 256.0, zero_point: -128 },
-            Self::Tanh => ActQuant { scale: 1.0 / 128.0, zero_point: 0 },
-            Self::Silu => calibrated,
+            Self::Sigmoid | Self::OneMinus => Some(ActQuant { scale: 1.0 / 256.0, zero_point: -128 }),
+            Self::Tanh => Some(ActQuant { scale: 1.0 / 128.0, zero_point: 0 }),
+            Self::Silu => None,
         }
+    }
+
+    /// The output quantisation: the fixed one, or `calibrated`.
+    pub fn output_quant(self, calibrated: ActQuant) -> ActQuant {
+        self.fixed_output_quant().unwrap_or(calibrated)
     }
 }
 
