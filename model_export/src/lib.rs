@@ -6,5 +6,6 @@ pub mod blob_writer;
 pub mod graph;
 pub mod lower;
 pub mod quantize;
+pub mod student;
 
 pub use blob_writer::{BlobBuilder, BlobWriteError};

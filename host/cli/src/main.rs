@@ -9,6 +9,7 @@ mod bench_render;
 mod dagger_cmd;
 mod dataset_cmd;
 mod events_cmd;
+mod export_cmd;
 mod offline_cmd;
 mod online_cmd;
 mod pipeline;
@@ -63,6 +64,9 @@ enum Command {
     /// The DAgger (`--from scratch`) or BC+DAgger (`--from offline`) baseline with online event
     /// rendering, on the `[online]` budget; evaluated with online rendering.
     Dagger(dagger_cmd::DaggerArgs),
+    /// Quantise a student checkpoint into the fixed-point weight blob of the flight computer,
+    /// calibrated and checked on the run's dataset.
+    Export(export_cmd::ExportArgs),
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
@@ -117,6 +121,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Online(args) => online_cmd::run(&args),
         Command::Dagger(args) => dagger_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
+        Command::Export(args) => export_cmd::run(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),
         Command::Bench { what: BenchCommand::Sim(args) } => bench::sim(&args),

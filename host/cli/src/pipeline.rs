@@ -98,12 +98,7 @@ impl PipelineConfig {
 }
 
 fn fnv1a(bytes: &[u8]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    format!("{h:016x}")
+    format!("{:016x}", evpilot_export::student::fnv1a64(bytes))
 }
 
 /// The config sections a stage's output depends on: its own and those of the stage it builds on.

@@ -31,6 +31,16 @@ impl EventPilot {
         Self { student, state }
     }
 
+    /// A pilot on the CPU for the student checkpoint at `path`.
+    pub fn load(path: &Path) -> Result<Self, LearnError> {
+        Ok(Self::new(Student::load(path, tch::Device::Cpu)?))
+    }
+
+    /// The student it flies.
+    pub fn student(&self) -> &Student {
+        &self.student
+    }
+
     /// Forgets the recurrent state (a new flight).
     pub fn reset(&mut self) {
         self.state = self.student.nets.encoder.initial_state();

@@ -125,6 +125,28 @@ impl Default for StudentConfig {
 /// One MBConv stage after scaling: (expansion, kernel, stride, output channels, repeats).
 pub type StageSpec = (usize, usize, usize, usize, usize);
 
+/// One MBConv block of the encoder, in order (what [`EventEncoder`] builds and the exporter walks).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct BlockSpec {
+    /// Variable prefix under `encoder.` (`s{stage}b{k}`).
+    pub name: String,
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Expansion factor of the 1×1 expansion (1: none).
+    pub expansion: usize,
+    /// Depthwise kernel size.
+    pub kernel: usize,
+    /// Depthwise stride.
+    pub stride: usize,
+    /// Residual connection (stride 1 and `c_in == c_out`).
+    pub residual: bool,
+    /// The ConvGRU after this block, if its stage has one and this block ends the stage
+    /// (`gru{stage}`).
+    pub gru: Option<String>,
+}
+
 impl StudentConfig {
     /// Channels `c` scaled by the width multiplier, rounded to a multiple of 8 (at least 8), as
     /// EfficientNet's `round_filters`.
@@ -142,6 +164,33 @@ impl StudentConfig {
             .take(self.stages)
             .map(|&(e, k, s, c, r)| (e, k, s, self.channels(c), (r as f64 * self.depth_mult).ceil().max(1.0) as usize))
             .collect()
+    }
+
+    /// The encoder's MBConv blocks in order, for event stacks after a stem of [`B0_STEM`] scaled
+    /// channels.
+    pub fn blocks(&self) -> Vec<BlockSpec> {
+        let mut c_in = self.channels(B0_STEM);
+        let mut blocks = Vec::new();
+        for (s, (expansion, kernel, stride, c_out, repeats)) in self.stage_specs().into_iter().enumerate() {
+            let stage = s + 1;
+            for r in 0..repeats {
+                let stride = if r == 0 { stride } else { 1 };
+                let gru = (r + 1 == repeats && self.conv_gru_after.contains(&stage)).then(|| format!("gru{stage}"));
+                let residual = stride == 1 && c_in == c_out;
+                blocks.push(BlockSpec {
+                    name: format!("s{stage}b{r}"),
+                    c_in,
+                    c_out,
+                    expansion,
+                    kernel,
+                    stride,
+                    residual,
+                    gru,
+                });
+                c_in = c_out;
+            }
+        }
+        blocks
     }
 
     /// Checks ranges; errors name the field.
@@ -209,10 +258,11 @@ struct MbConv {
 }
 
 impl MbConv {
-    fn new(p: &nn::Path, c_in: usize, c_out: usize, expansion: usize, k: usize, stride: usize, se: bool) -> Self {
-        let mid = c_in * expansion;
-        let expand = (expansion != 1).then(|| ConvBn::new(&(p / "expand"), c_in, mid, 1, 1, 1));
-        let depthwise = ConvBn::new(&(p / "depthwise"), mid, mid, k, stride, mid);
+    fn new(p: &nn::Path, b: &BlockSpec, se: bool) -> Self {
+        let (c_in, c_out) = (b.c_in, b.c_out);
+        let mid = c_in * b.expansion;
+        let expand = (b.expansion != 1).then(|| ConvBn::new(&(p / "expand"), c_in, mid, 1, 1, 1));
+        let depthwise = ConvBn::new(&(p / "depthwise"), mid, mid, b.kernel, b.stride, mid);
         let se = se.then(|| {
             let squeezed = (c_in / 4).max(1) as i64;
             let c = nn::ConvConfig::default();
@@ -222,7 +272,7 @@ impl MbConv {
             )
         });
         let project = ConvBn::new(&(p / "project"), mid, c_out, 1, 1, 1);
-        Self { expand, depthwise, se, project, residual: stride == 1 && c_in == c_out }
+        Self { expand, depthwise, se, project, residual: b.residual }
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
@@ -296,10 +346,10 @@ impl EncoderState {
 #[derive(Debug)]
 pub struct EventEncoder {
     stem: ConvBn,
-    /// Blocks with the 1-based stage they belong to.
-    blocks: Vec<(usize, MbConv)>,
-    /// ConvGRUs with the stage they follow.
-    grus: Vec<(usize, ConvGru)>,
+    /// Blocks, each with the ConvGRU that follows it (if any).
+    blocks: Vec<(MbConv, Option<ConvGru>)>,
+    /// Number of ConvGRUs.
+    n_grus: usize,
     proj1: nn::Linear,
     proj2: nn::Linear,
 }
@@ -309,27 +359,24 @@ impl EventEncoder {
     pub fn new(p: &nn::Path, cfg: &StudentConfig, in_channels: usize) -> Self {
         let stem_c = cfg.channels(B0_STEM);
         let stem = ConvBn::new(&(p / "stem"), in_channels, stem_c, 3, 2, 1);
-        let (mut blocks, mut grus, mut c_in) = (Vec::new(), Vec::new(), stem_c);
-        for (s, (e, k, stride, c_out, repeats)) in cfg.stage_specs().into_iter().enumerate() {
-            let stage = s + 1;
-            for r in 0..repeats {
-                let st = if r == 0 { stride } else { 1 };
-                let block = MbConv::new(&(p / format!("s{stage}b{r}")), c_in, c_out, e, k, st, cfg.squeeze_excite);
-                blocks.push((stage, block));
-                c_in = c_out;
-            }
-            if cfg.conv_gru_after.contains(&stage) {
-                grus.push((stage, ConvGru::new(&(p / format!("gru{stage}")), c_out)));
-            }
-        }
+        let specs = cfg.blocks();
+        let c_in = specs.last().map_or(stem_c, |b| b.c_out);
+        let blocks: Vec<(MbConv, Option<ConvGru>)> = specs
+            .iter()
+            .map(|b| {
+                let block = MbConv::new(&(p / b.name.as_str()), b, cfg.squeeze_excite);
+                (block, b.gru.as_ref().map(|g| ConvGru::new(&(p / g.as_str()), b.c_out)))
+            })
+            .collect();
+        let n_grus = blocks.iter().filter(|(_, g)| g.is_some()).count();
         let proj1 = nn::linear(p / "proj1", c_in as i64, cfg.projection_hidden as i64, Default::default());
         let proj2 = nn::linear(p / "proj2", cfg.projection_hidden as i64, cfg.feature_dim as i64, Default::default());
-        Self { stem, blocks, grus, proj1, proj2 }
+        Self { stem, blocks, n_grus, proj1, proj2 }
     }
 
     /// A fresh recurrent state.
     pub fn initial_state(&self) -> EncoderState {
-        EncoderState { hidden: self.grus.iter().map(|_| None).collect() }
+        EncoderState { hidden: (0..self.n_grus).map(|_| None).collect() }
     }
 
     /// One time step: event stacks `x` (`[B, C, H, W]`, float) → h_S `[B, feature_dim]`, advancing
@@ -337,10 +384,9 @@ impl EventEncoder {
     pub fn forward_t(&self, x: &Tensor, state: &mut EncoderState, train: bool) -> Tensor {
         let mut h = self.stem.forward_t(x, train).silu();
         let mut gru = 0;
-        for (k, (stage, block)) in self.blocks.iter().enumerate() {
+        for (block, conv_gru) in &self.blocks {
             h = block.forward_t(&h, train);
-            let stage_ends = self.blocks.get(k + 1).is_none_or(|(next, _)| next != stage);
-            if stage_ends && let Some((_, g)) = self.grus.iter().find(|(s, _)| s == stage) {
+            if let Some(g) = conv_gru {
                 let new = g.step(&h, state.hidden[gru].as_ref());
                 state.hidden[gru] = Some(new.shallow_clone());
                 gru += 1;
@@ -529,6 +575,11 @@ mod tests {
         let (_, paper) = shapes(&StudentConfig::default(), 48, 64);
         assert!(params * 10 < paper, "quick {params} vs paper {paper} parameters");
         assert_eq!(cfg.stage_specs().iter().map(|s| s.3).collect::<Vec<_>>(), [8, 8, 16, 24, 32]);
+        let blocks = cfg.blocks();
+        let grus: Vec<(&str, &str)> =
+            blocks.iter().filter_map(|b| Some((b.name.as_str(), b.gru.as_deref()?))).collect();
+        assert_eq!(grus, [("s3b0", "gru3"), ("s4b1", "gru4")], "one ConvGRU after the last block of stages 3 and 4");
+        assert!(blocks.windows(2).all(|p| p[0].c_out == p[1].c_in), "channels chain");
     }
 
     #[test]

@@ -92,6 +92,26 @@ impl Student {
         Tensor::from_slice(&rows).view([b, self.shapes.obs_dim as i64]).to_device(self.nets.vs.device())
     }
 
+    /// Observation indices of the deployed step's vector input (`evpilot_core::policy`): command in
+    /// the body frame (3), previous action (4), then the decoder's state inputs.
+    pub fn vector_obs_indices(&self) -> Vec<usize> {
+        use evpilot_sim::observation::{CMD_BODY, PREV_ACTION};
+        (CMD_BODY..CMD_BODY + 3).chain(PREV_ACTION..PREV_ACTION + 4).chain(self.cfg.state.obs_indices()).collect()
+    }
+
+    /// The deployed vector input for observation `obs`.
+    pub fn deployed_vector(&self, obs: &[f32]) -> Vec<f32> {
+        self.vector_obs_indices().iter().map(|&i| obs[i]).collect()
+    }
+
+    /// `(offset, gain, clip)` of each deployed vector value: the observation normalisation
+    /// `clip((x − mean) / sqrt(var + 1e-8))` the decoder was trained with.
+    pub fn deployed_vector_norm(&self) -> Vec<(f32, f32, f32)> {
+        let n = &self.obs_norm;
+        let triple = |i: usize| (n.mean[i] as f32, (1.0 / (n.var[i] + 1e-8).sqrt()) as f32, n.clip as f32);
+        self.vector_obs_indices().into_iter().map(triple).collect()
+    }
+
     /// The weights, normalisation and shapes as a checkpoint (metadata `format`, `student`, `shapes`,
     /// `scales`).
     pub fn checkpoint(&self) -> Checkpoint {

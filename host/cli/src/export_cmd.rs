@@ -1,0 +1,424 @@
+//! `evpilot export`: the student checkpoint → the fixed-point weight blob the flight computer runs.
+//! Builds the exporter's float graph from the safetensors weights, checks it against the trainer's own
+//! forward pass, calibrates every activation range on training episodes, writes the blob, and measures
+//! float-vs-fixed action error on held-out episodes, each walked from its start through the deployed
+//! step (`evpilot_core::policy`) so the ConvGRU state is exercised as in flight.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use evpilot_core::blob::Blob;
+use evpilot_core::policy::Policy;
+use evpilot_export::graph::{Graph, Ranges};
+use evpilot_export::student::{BlockArch, StudentArch, Weights, fnv1a64, student_graph};
+use evpilot_learn::dataset::Dataset;
+use evpilot_learn::event_pilot::EventPilot;
+use evpilot_learn::offline;
+use evpilot_learn::sequences::EventSequences;
+use evpilot_learn::student_model::Student;
+use evpilot_sim::EnvModel;
+use serde::{Deserialize, Serialize};
+
+use crate::pipeline::{PipelineConfig, progress_bar, write_atomic};
+
+/// Arguments of `evpilot export`.
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// Run config (TOML), e.g. `configs/quick.toml`: its dataset calibrates and checks the export.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Directory that holds run directories.
+    #[arg(long, default_value = "runs")]
+    pub runs_dir: PathBuf,
+    /// Student checkpoint; default: the run's approximate-IL student (`online/`), else the offline one.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Blob to write; default `runs/<name>/export/model.evb` (an `export.json` report goes beside it).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Training shards whose episodes calibrate the activation ranges.
+    #[arg(long, default_value_t = 2)]
+    pub calibration_shards: usize,
+    /// Held-out shards whose episodes measure the float-vs-fixed error.
+    #[arg(long, default_value_t = 2)]
+    pub check_shards: usize,
+}
+
+/// Action differences over a set of steps.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct ActionError {
+    /// Mean |a − b| over steps and the 4 action values.
+    pub mean_abs: f64,
+    /// Largest |a − b|.
+    pub max_abs: f64,
+    /// Mean squared difference.
+    pub mse: f64,
+}
+
+impl ActionError {
+    fn of(a: &[[f32; 4]], b: &[[f32; 4]]) -> Self {
+        let d: Vec<f64> = a.iter().zip(b).flat_map(|(x, y)| (0..4).map(|k| f64::from(x[k] - y[k]))).collect();
+        let n = d.len().max(1) as f64;
+        Self {
+            mean_abs: d.iter().map(|v| v.abs()).sum::<f64>() / n,
+            max_abs: d.iter().fold(0.0, |m, v| m.max(v.abs())),
+            mse: d.iter().map(|v| v * v).sum::<f64>() / n,
+        }
+    }
+}
+
+/// What `evpilot export` measured (`export.json`).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ExportReport {
+    /// The float checkpoint.
+    pub checkpoint: String,
+    /// Its FNV-1a 64 hash, as recorded in the blob.
+    pub model_hash: String,
+    /// Blob size, bytes.
+    pub blob_bytes: usize,
+    /// Arena the blob needs, bytes.
+    pub arena_bytes: usize,
+    /// Multiply-accumulates per control step.
+    pub macs_per_step: usize,
+    /// Ops in the blob.
+    pub ops: usize,
+    /// Steps the ranges were calibrated on.
+    pub calibration_steps: usize,
+    /// Held-out steps of the checks.
+    pub check_steps: usize,
+    /// The exporter's float graph vs the trainer's forward pass (should be float rounding only).
+    pub graph_vs_trainer: ActionError,
+    /// The blob through the deployed step vs the float graph.
+    pub fixed_vs_float: ActionError,
+    /// Action MSE to the teacher's labels: the float student.
+    pub float_teacher_mse: f64,
+    /// Action MSE to the teacher's labels: the blob.
+    pub fixed_teacher_mse: f64,
+}
+
+/// The exporter's view of a student: its MBConv blocks, input shapes and vector normalisation.
+pub fn student_arch(student: &Student) -> StudentArch {
+    let se = student.cfg.squeeze_excite;
+    let blocks = student
+        .cfg
+        .blocks()
+        .into_iter()
+        .map(|b| BlockArch {
+            name: b.name,
+            kernel: b.kernel,
+            stride: b.stride,
+            expand: b.expansion != 1,
+            squeeze_excite: se,
+            residual: b.residual,
+            gru: b.gru,
+        })
+        .collect();
+    StudentArch {
+        events_hwc: student.shapes.events_hwc,
+        event_clip: student.cfg.event_clip,
+        blocks,
+        vector_norm: student.deployed_vector_norm(),
+        // tch's BatchNorm default.
+        bn_eps: 1e-5,
+    }
+}
+
+/// Episodes of `shards` as (event counts, observation, teacher action) per step.
+struct Episodes {
+    seqs: EventSequences,
+}
+
+impl Episodes {
+    fn load(ds: &Dataset, shards: &[usize]) -> Result<Self> {
+        Ok(Self { seqs: EventSequences::from_dataset(ds, shards, true)? })
+    }
+
+    fn steps(&self) -> usize {
+        self.seqs.rows()
+    }
+
+    /// Row `r`: counts, observation, teacher action.
+    fn row(&self, r: usize) -> (&[u16], &[f32], &[f32]) {
+        let n = self.seqs.stack_len();
+        let sim = self.seqs.sim.as_ref().expect("loaded with labels");
+        let d = sim.obs_dim;
+        (&self.seqs.events[r * n..(r + 1) * n], &sim.obs[r * d..(r + 1) * d], &sim.action[r * 4..(r + 1) * 4])
+    }
+}
+
+/// Calibrates the ranges of `graph` on every step of `eps`, each episode from a fresh state.
+fn calibrate(graph: &Graph, student: &Student, eps: &Episodes) -> Result<Ranges> {
+    let mut ranges = Ranges::new(graph);
+    let bar = progress_bar(eps.steps(), "calibrating {bar:30} {pos}/{len} steps {elapsed}");
+    for ep in &eps.seqs.episodes {
+        let mut state = graph.initial_state();
+        for r in ep.clone() {
+            let (counts, obs, _) = eps.row(r);
+            let events: Vec<f32> = counts.iter().map(|&c| f32::from(c)).collect();
+            let values = graph.run(&[&events, &student.deployed_vector(obs)], &mut state)?;
+            ranges.observe(&values);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    Ok(ranges)
+}
+
+/// Actions of the trainer's forward pass, the float graph and the blob on every step of `eps`, and the
+/// teacher labels.
+#[allow(clippy::type_complexity)]
+fn check(
+    graph: &Graph,
+    blob_bytes: &[u8],
+    pilot: &mut EventPilot,
+    eps: &Episodes,
+    model: &EnvModel,
+) -> Result<(Vec<[f32; 4]>, Vec<[f32; 4]>, Vec<[f32; 4]>, Vec<[f32; 4]>)> {
+    let blob = Blob::parse(blob_bytes).map_err(|e| anyhow::anyhow!("the written blob does not parse: {e:?}"))?;
+    let mut arena = vec![0i8; blob.arena_len];
+    let mut scratch = vec![0i8; eps.seqs.stack_len()];
+    let deployed: Vec<Vec<f32>> = (0..eps.steps()).map(|r| pilot.student().deployed_vector(eps.row(r).1)).collect();
+    let mut policy = Policy::new(blob, &mut arena, model.quad.scaling).map_err(|e| anyhow::anyhow!("policy: {e:?}"))?;
+    let (mut trainer, mut float, mut fixed, mut teacher) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let bar = progress_bar(eps.steps(), "checking {bar:30} {pos}/{len} steps {elapsed}");
+    for ep in &eps.seqs.episodes {
+        pilot.reset();
+        policy.reset();
+        let mut state = graph.initial_state();
+        for r in ep.clone() {
+            let (counts, obs, label) = eps.row(r);
+            trainer.push(pilot.act(counts, obs));
+            let events: Vec<f32> = counts.iter().map(|&c| f32::from(c)).collect();
+            let v = &deployed[r];
+            let out = &graph.run(&[&events, v], &mut state)?[graph.output];
+            float.push([out[0], out[1], out[2], out[3]]);
+            let (cmd, prev, st) = ([v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]);
+            let (action, _) =
+                policy.step(counts, &mut scratch, cmd, prev, st).map_err(|e| anyhow::anyhow!("policy step: {e:?}"))?;
+            fixed.push(action);
+            teacher.push([label[0], label[1], label[2], label[3]]);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    Ok((trainer, float, fixed, teacher))
+}
+
+/// The default checkpoint of a run: the approximate-IL student, else the offline one.
+fn default_checkpoint(run_dir: &Path) -> Result<PathBuf> {
+    ["online", "offline"]
+        .iter()
+        .map(|stage| run_dir.join(stage).join("student.safetensors"))
+        .find(|p| p.exists())
+        .with_context(|| {
+            format!("no student in {} (run `evpilot offline` or `evpilot online` first)", run_dir.display())
+        })
+}
+
+/// Runs `evpilot export`.
+pub fn run(args: &ExportArgs) -> Result<()> {
+    let cfg = PipelineConfig::load(&args.config)?;
+    let run_dir = args.runs_dir.join(&cfg.name);
+    let checkpoint = match &args.checkpoint {
+        Some(p) => p.clone(),
+        None => default_checkpoint(&run_dir)?,
+    };
+    let out = args.out.clone().unwrap_or_else(|| run_dir.join("export").join("model.evb"));
+    let report = export(&cfg, &run_dir, &checkpoint, &out, args.calibration_shards, args.check_shards)?;
+    print!("{}", report_text(&report, &out));
+    Ok(())
+}
+
+/// Exports `checkpoint` to the blob `out` (and `export.json` beside it), calibrating and checking on
+/// the run's dataset.
+pub fn export(
+    cfg: &PipelineConfig,
+    run_dir: &Path,
+    checkpoint: &Path,
+    out: &Path,
+    calibration_shards: usize,
+    check_shards: usize,
+) -> Result<ExportReport> {
+    if calibration_shards == 0 || check_shards == 0 {
+        bail!("--calibration-shards and --check-shards must be ≥ 1");
+    }
+    let bytes = std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
+    let mut pilot = EventPilot::load(checkpoint)?;
+    let student = pilot.student();
+    let weights = Weights::from_safetensors(&bytes).with_context(|| checkpoint.display().to_string())?;
+    let graph = student_graph(&weights, &student_arch(student))
+        .with_context(|| format!("building the export graph of {}", checkpoint.display()))?;
+
+    let ds = Dataset::open(&run_dir.join("dataset")).context("the run's dataset calibrates the export")?;
+    if ds.manifest.shapes.events_hwc != student.shapes.events_hwc {
+        bail!(
+            "the dataset has {:?} event stacks, the student {:?}",
+            ds.manifest.shapes.events_hwc,
+            student.shapes.events_hwc
+        );
+    }
+    let (train, hold) = offline::split(ds.manifest.shards.len(), cfg.offline.holdout_fraction);
+    let calib = Episodes::load(&ds, &train[..calibration_shards.min(train.len())])?;
+    let ranges = calibrate(&graph, student, &calib)?;
+    let hash = fnv1a64(&bytes);
+    let blob_bytes = evpilot_export::lower::lower(&graph, &ranges, hash)?;
+    let blob = Blob::parse(&blob_bytes).map_err(|e| anyhow::anyhow!("the written blob does not parse: {e:?}"))?;
+    let (arena_bytes, macs, ops) = (blob.arena_len, blob.macs(), blob.n_ops());
+
+    let held = Episodes::load(&ds, &hold[..check_shards.min(hold.len())])?;
+    let model = EnvModel::new(cfg.sim.clone())?;
+    let (trainer, float, fixed, teacher) = check(&graph, &blob_bytes, &mut pilot, &held, &model)?;
+    let report = ExportReport {
+        checkpoint: checkpoint.display().to_string(),
+        model_hash: format!("{hash:016x}"),
+        blob_bytes: blob_bytes.len(),
+        arena_bytes,
+        macs_per_step: macs,
+        ops,
+        calibration_steps: calib.steps(),
+        check_steps: held.steps(),
+        graph_vs_trainer: ActionError::of(&float, &trainer),
+        fixed_vs_float: ActionError::of(&fixed, &float),
+        float_teacher_mse: ActionError::of(&float, &teacher).mse,
+        fixed_teacher_mse: ActionError::of(&fixed, &teacher).mse,
+    };
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    write_atomic(out, &blob_bytes)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    write_atomic(&out.with_file_name("export.json"), json.as_bytes())?;
+    Ok(report)
+}
+
+/// A few lines for the terminal.
+fn report_text(r: &ExportReport, out: &Path) -> String {
+    let e = |a: &ActionError| format!("mean |Δa| {:.5}, max {:.5}, MSE {:.2e}", a.mean_abs, a.max_abs, a.mse);
+    format!(
+        "wrote {} ({} bytes; arena {} bytes; {} ops; {:.2} M MACs per step)\n\
+         calibrated on {} steps; checked on {} held-out steps from each episode's start:\n\
+         float graph vs trainer: {}\n\
+         blob vs float:          {}\n\
+         action MSE to the teacher: float {:.5}, blob {:.5}\n",
+        out.display(),
+        r.blob_bytes,
+        r.arena_bytes,
+        r.ops,
+        r.macs_per_step as f64 / 1e6,
+        r.calibration_steps,
+        r.check_steps,
+        e(&r.graph_vs_trainer),
+        e(&r.fixed_vs_float),
+        r.float_teacher_mse,
+        r.fixed_teacher_mse,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use evpilot_learn::student::StudentConfig;
+    use evpilot_learn::student_model::{MapScales, StudentShapes};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    const HWC: [usize; 3] = [12, 16, 4];
+
+    /// A small student of the real architecture (squeeze-excite, two ConvGRUs, full state inputs)
+    /// with BatchNorm statistics and weights perturbed away from their initial values, saved to disk.
+    fn saved_student(path: &Path) {
+        let cfg = StudentConfig {
+            width_mult: 0.25,
+            stages: 3,
+            conv_gru_after: vec![2, 3],
+            feature_dim: 8,
+            projection_hidden: 16,
+            approx_hidden: vec![16],
+            aux_hidden: vec![16],
+            ..StudentConfig::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let obs: Vec<f32> = (0..33 * 50).map(|i| rng.random_range(-2.0..2.0) * (1.0 + (i % 33) as f32 * 0.2)).collect();
+        let norm = Student::fit_obs_norm(&obs, 33);
+        let shapes = StudentShapes { events_hwc: HWC, obs_dim: 33, band_len: 24, distance_bins: 10 };
+        let scales = MapScales { band_m: 10.0, distance_m: 10.0 };
+        let s = Student::new(&cfg, shapes, norm, scales, 5, tch::Device::Cpu).unwrap();
+        tch::no_grad(|| {
+            for (name, mut t) in s.nets.vs.variables() {
+                let noise = t.rand_like() - 0.5;
+                if name.ends_with("running_var") {
+                    t.copy_(&(noise.abs() * 2.0 + 0.3));
+                } else if name.ends_with("running_mean") || name.contains(".bn.") {
+                    let _ = t.g_add_(&(noise * 0.4));
+                } else {
+                    let _ = t.g_add_(&(noise * 0.1));
+                }
+            }
+        });
+        s.checkpoint().save(path).unwrap();
+    }
+
+    fn random_step(rng: &mut ChaCha8Rng) -> (Vec<u16>, Vec<f32>) {
+        let counts = (0..HWC.iter().product::<usize>())
+            .map(|_| if rng.random_bool(0.3) { rng.random_range(0..12) } else { 0 })
+            .collect();
+        let obs = (0..33).map(|_| rng.random_range(-3.0..3.0)).collect();
+        (counts, obs)
+    }
+
+    #[test]
+    fn the_exported_graph_is_the_trainers_network_and_the_blob_follows_it() {
+        let dir = std::env::temp_dir().join(format!("evpilot-export-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("student.safetensors");
+        saved_student(&path);
+        let mut pilot = EventPilot::load(&path).unwrap();
+        let weights = Weights::from_safetensors(&std::fs::read(&path).unwrap()).unwrap();
+        let graph = student_graph(&weights, &student_arch(pilot.student())).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let episodes: Vec<Vec<(Vec<u16>, Vec<f32>)>> =
+            (0..3).map(|_| (0..8).map(|_| random_step(&mut rng)).collect()).collect();
+        let events = |c: &[u16]| c.iter().map(|&v| f32::from(v)).collect::<Vec<f32>>();
+
+        // Float graph vs the trainer's forward pass, recurrent state included.
+        let mut ranges = Ranges::new(&graph);
+        let mut float = Vec::new();
+        for ep in &episodes {
+            pilot.reset();
+            let mut state = graph.initial_state();
+            for (counts, obs) in ep {
+                let want = pilot.act(counts, obs);
+                let values = graph.run(&[&events(counts), &pilot.student().deployed_vector(obs)], &mut state).unwrap();
+                let got = &values[graph.output];
+                for k in 0..4 {
+                    assert!((got[k] - want[k]).abs() < 1e-4, "action {k}: graph {} vs trainer {}", got[k], want[k]);
+                }
+                float.push([got[0], got[1], got[2], got[3]]);
+                ranges.observe(&values);
+            }
+        }
+        assert!(float.iter().flatten().any(|a| a.abs() > 0.1), "a degenerate student hides errors");
+
+        // The blob through the deployed step, on the same episodes (calibrated on them).
+        let bytes = evpilot_export::lower::lower(&graph, &ranges, 1).unwrap();
+        let blob = Blob::parse(&bytes).unwrap();
+        let mut arena = vec![0i8; blob.arena_len];
+        let scaling = EnvModel::new(Default::default()).unwrap().quad.scaling;
+        let mut policy = Policy::new(blob, &mut arena, scaling).unwrap();
+        let mut scratch = vec![0i8; HWC.iter().product()];
+        let mut worst = 0.0f32;
+        for (ep, want) in episodes.iter().zip(float.chunks(8)) {
+            policy.reset();
+            for ((counts, obs), want) in ep.iter().zip(want) {
+                let v = pilot.student().deployed_vector(obs);
+                let (a, _) =
+                    policy.step(counts, &mut scratch, [v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]).unwrap();
+                worst = a.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
+            }
+        }
+        // About 30 int8 layers with two recurrent ConvGRUs: measured 0.043 on this net (11 LSB of the
+        // tanh output); the quick student's held-out figure is in docs/results.md.
+        assert!(worst < 0.1, "worst |fixed − float| {worst}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
