@@ -86,6 +86,28 @@ pub enum Op {
     Concat(NodeId, NodeId),
 }
 
+impl Op {
+    /// A short name of the op's kind (`conv`, `depthwise`, `fc`, `add`, `mul`, `pool`, `silu`,
+    /// `sigmoid`, `tanh`, `one_minus`, `concat`, `input`, `state`).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Input { .. } => "input",
+            Self::State => "state",
+            Self::Conv { groups, .. } if *groups > 1 => "depthwise",
+            Self::Conv { .. } => "conv",
+            Self::Fc { .. } => "fc",
+            Self::Add(..) => "add",
+            Self::Mul(..) => "mul",
+            Self::GlobalAvgPool(_) => "pool",
+            Self::Act(_, Activation::Silu) => "silu",
+            Self::Act(_, Activation::Sigmoid) => "sigmoid",
+            Self::Act(_, Activation::Tanh) => "tanh",
+            Self::Act(_, Activation::OneMinus) => "one_minus",
+            Self::Concat(..) => "concat",
+        }
+    }
+}
+
 /// A node: its op and output shape `[h, w, c]`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Node {
@@ -307,6 +329,17 @@ impl Graph {
     /// One step: `inputs[k]` (real values, before normalisation) into input `k`; returns every node's
     /// value and advances `state`.
     pub fn run(&self, inputs: &[&[f32]], state: &mut GraphState) -> Result<Vec<Vec<f32>>, GraphError> {
+        self.run_with(inputs, state, &|_| None)
+    }
+
+    /// [`Graph::run`] with the output of every node `id` for which `fake_quant(id)` is `Some(q)`
+    /// rounded to `q`'s int8 grid (simulated quantisation, to find the layers that lose most).
+    pub fn run_with(
+        &self,
+        inputs: &[&[f32]],
+        state: &mut GraphState,
+        fake_quant: &dyn Fn(NodeId) -> Option<ActQuant>,
+    ) -> Result<Vec<Vec<f32>>, GraphError> {
         if inputs.len() != self.n_inputs() {
             return Err(GraphError::Inputs(format!("{} given, the graph has {}", inputs.len(), self.n_inputs())));
         }
@@ -353,6 +386,10 @@ impl Graph {
                         .copied()
                         .collect()
                 }
+            };
+            let value = match fake_quant(id) {
+                Some(q) => value.into_iter().map(|x| q.dequantize(q.quantize(x))).collect(),
+                None => value,
             };
             v.push(value);
         }

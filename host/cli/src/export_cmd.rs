@@ -4,12 +4,15 @@
 //! float-vs-fixed action error on held-out episodes, each walked from its start through the deployed
 //! step (`evpilot_core::policy`) so the ConvGRU state is exercised as in flight.
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use evpilot_core::blob::Blob;
 use evpilot_core::policy::Policy;
 use evpilot_export::graph::{Graph, Ranges};
+use evpilot_export::lower::node_quants;
+use evpilot_export::quantize::ActQuant;
 use evpilot_export::student::{BlockArch, StudentArch, Weights, fnv1a64, student_graph};
 use evpilot_learn::dataset::Dataset;
 use evpilot_learn::event_pilot::EventPilot;
@@ -42,6 +45,10 @@ pub struct ExportArgs {
     /// Held-out shards whose episodes measure the float-vs-fixed error.
     #[arg(long, default_value_t = 2)]
     pub check_shards: usize,
+    /// Also measure, per op kind, the error when only that kind is rounded to int8 (float otherwise):
+    /// which layers lose most.
+    #[arg(long)]
+    pub sensitivity: bool,
 }
 
 /// Action differences over a set of steps.
@@ -94,6 +101,21 @@ pub struct ExportReport {
     pub float_teacher_mse: f64,
     /// Action MSE to the teacher's labels: the blob.
     pub fixed_teacher_mse: f64,
+    /// With `--sensitivity`: per op kind, the action error vs the float graph when only that kind's
+    /// outputs are rounded to their int8 grid.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sensitivity: Vec<KindError>,
+}
+
+/// The action error caused by rounding one kind of op (see [`ExportReport::sensitivity`]).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct KindError {
+    /// Op kind (`evpilot_export::graph::Op::kind`).
+    pub kind: String,
+    /// Nodes of that kind.
+    pub nodes: usize,
+    /// Action error vs the float graph.
+    pub error: ActionError,
 }
 
 /// The exporter's view of a student: its MBConv blocks, input shapes and vector normalisation.
@@ -146,22 +168,63 @@ impl Episodes {
     }
 }
 
-/// Calibrates the ranges of `graph` on every step of `eps`, each episode from a fresh state.
-fn calibrate(graph: &Graph, student: &Student, eps: &Episodes) -> Result<Ranges> {
-    let mut ranges = Ranges::new(graph);
-    let bar = progress_bar(eps.steps(), "calibrating {bar:30} {pos}/{len} steps {elapsed}");
+/// Runs `graph` on every step of `eps`, each episode from a fresh state, with the nodes `fake_quant`
+/// names rounded to their int8 grid; hands every step's node values to `observe`.
+fn walk(
+    graph: &Graph,
+    student: &Student,
+    eps: &Episodes,
+    fake_quant: &dyn Fn(usize) -> Option<ActQuant>,
+    observe: &mut dyn FnMut(&[Vec<f32>]),
+) -> Result<()> {
     for ep in &eps.seqs.episodes {
         let mut state = graph.initial_state();
         for r in ep.clone() {
             let (counts, obs, _) = eps.row(r);
             let events: Vec<f32> = counts.iter().map(|&c| f32::from(c)).collect();
-            let values = graph.run(&[&events, &student.deployed_vector(obs)], &mut state)?;
-            ranges.observe(&values);
-            bar.inc(1);
+            observe(&graph.run_with(&[&events, &student.deployed_vector(obs)], &mut state, fake_quant)?);
         }
     }
+    Ok(())
+}
+
+/// Calibrates the ranges (min/max) of `graph` on every step of `eps`.
+fn calibrate(graph: &Graph, student: &Student, eps: &Episodes) -> Result<Ranges> {
+    let mut ranges = Ranges::new(graph);
+    let bar = progress_bar(eps.steps(), "calibrating {bar:30} {pos}/{len} steps {elapsed}");
+    walk(graph, student, eps, &|_| None, &mut |v| {
+        ranges.observe(v);
+        bar.inc(1);
+    })?;
     bar.finish_and_clear();
     Ok(ranges)
+}
+
+/// Per op kind, the action error vs the float graph on `eps` when only that kind is rounded.
+fn sensitivity(graph: &Graph, ranges: &Ranges, student: &Student, eps: &Episodes) -> Result<Vec<KindError>> {
+    let quants = node_quants(graph, ranges);
+    let kinds: BTreeSet<&str> = graph.nodes.iter().map(|n| n.op.kind()).collect();
+    let actions = |fake_quant: &dyn Fn(usize) -> Option<ActQuant>| -> Result<Vec<[f32; 4]>> {
+        let mut out = Vec::new();
+        walk(graph, student, eps, fake_quant, &mut |v| {
+            let a = &v[graph.output];
+            out.push([a[0], a[1], a[2], a[3]]);
+        })?;
+        Ok(out)
+    };
+    let float = actions(&|_| None)?;
+    let bar = progress_bar(kinds.len(), "sensitivity {bar:30} {pos}/{len} op kinds {elapsed}");
+    let mut rows = Vec::new();
+    for kind in kinds {
+        let of_kind = |id: usize| graph.nodes[id].op.kind() == kind;
+        let rounded = actions(&|id| of_kind(id).then_some(quants[id]))?;
+        let nodes = (0..graph.nodes.len()).filter(|&id| of_kind(id)).count();
+        rows.push(KindError { kind: kind.into(), nodes, error: ActionError::of(&rounded, &float) });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    rows.sort_by(|a, b| b.error.mean_abs.total_cmp(&a.error.mean_abs));
+    Ok(rows)
 }
 
 /// Actions of the trainer's forward pass, the float graph and the blob on every step of `eps`, and the
@@ -224,20 +287,22 @@ pub fn run(args: &ExportArgs) -> Result<()> {
         None => default_checkpoint(&run_dir)?,
     };
     let out = args.out.clone().unwrap_or_else(|| run_dir.join("export").join("model.evb"));
-    let report = export(&cfg, &run_dir, &checkpoint, &out, args.calibration_shards, args.check_shards)?;
+    let shards = (args.calibration_shards, args.check_shards);
+    let report = export(&cfg, &run_dir, &checkpoint, &out, shards, args.sensitivity)?;
     print!("{}", report_text(&report, &out));
     Ok(())
 }
 
-/// Exports `checkpoint` to the blob `out` (and `export.json` beside it), calibrating and checking on
-/// the run's dataset.
+/// Exports `checkpoint` to the blob `out` (and `export.json` beside it), calibrating on `shards.0`
+/// training shards and checking on `shards.1` held-out shards of the run's dataset (and measuring the
+/// per-kind sensitivity if asked).
 pub fn export(
     cfg: &PipelineConfig,
     run_dir: &Path,
     checkpoint: &Path,
     out: &Path,
-    calibration_shards: usize,
-    check_shards: usize,
+    (calibration_shards, check_shards): (usize, usize),
+    with_sensitivity: bool,
 ) -> Result<ExportReport> {
     if calibration_shards == 0 || check_shards == 0 {
         bail!("--calibration-shards and --check-shards must be ≥ 1");
@@ -267,6 +332,8 @@ pub fn export(
 
     let held = Episodes::load(&ds, &hold[..check_shards.min(hold.len())])?;
     let model = EnvModel::new(cfg.sim.clone())?;
+    let sensitivity =
+        if with_sensitivity { sensitivity(&graph, &ranges, pilot.student(), &held)? } else { Vec::new() };
     let (trainer, float, fixed, teacher) = check(&graph, &blob_bytes, &mut pilot, &held, &model)?;
     let report = ExportReport {
         checkpoint: checkpoint.display().to_string(),
@@ -281,6 +348,7 @@ pub fn export(
         fixed_vs_float: ActionError::of(&fixed, &float),
         float_teacher_mse: ActionError::of(&float, &teacher).mse,
         fixed_teacher_mse: ActionError::of(&fixed, &teacher).mse,
+        sensitivity,
     };
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -294,7 +362,14 @@ pub fn export(
 /// A few lines for the terminal.
 fn report_text(r: &ExportReport, out: &Path) -> String {
     let e = |a: &ActionError| format!("mean |Δa| {:.5}, max {:.5}, MSE {:.2e}", a.mean_abs, a.max_abs, a.mse);
-    format!(
+    let mut sens = String::new();
+    if !r.sensitivity.is_empty() {
+        sens.push_str("only one op kind rounded to int8, vs the float graph:\n");
+        for k in &r.sensitivity {
+            sens.push_str(&format!("  {:>10} ({:>3} nodes): {}\n", k.kind, k.nodes, e(&k.error)));
+        }
+    }
+    sens + &format!(
         "wrote {} ({} bytes; arena {} bytes; {} ops; {:.2} M MACs per step)\n\
          calibrated on {} steps; checked on {} held-out steps from each episode's start:\n\
          float graph vs trainer: {}\n\
