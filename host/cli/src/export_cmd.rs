@@ -332,8 +332,7 @@ pub fn export(
 
     let held = Episodes::load(&ds, &hold[..check_shards.min(hold.len())])?;
     let model = EnvModel::new(cfg.sim.clone())?;
-    let sensitivity =
-        if with_sensitivity { sensitivity(&graph, &ranges, pilot.student(), &held)? } else { Vec::new() };
+    let sensitivity = if with_sensitivity { sensitivity(&graph, &ranges, pilot.student(), &held)? } else { Vec::new() };
     let (trainer, float, fixed, teacher) = check(&graph, &blob_bytes, &mut pilot, &held, &model)?;
     let report = ExportReport {
         checkpoint: checkpoint.display().to_string(),
@@ -410,6 +409,9 @@ mod tests {
             projection_hidden: 16,
             approx_hidden: vec![16],
             aux_hidden: vec![16],
+            vector_width: 16,
+            fusion_width: 32,
+            head_hidden: 16,
             ..StudentConfig::default()
         };
         let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -418,16 +420,24 @@ mod tests {
         let shapes = StudentShapes { events_hwc: HWC, obs_dim: 33, band_len: 24, distance_bins: 10 };
         let scales = MapScales { band_m: 10.0, distance_m: 10.0 };
         let s = Student::new(&cfg, shapes, norm, scales, 5, tch::Device::Cpu).unwrap();
+        // Every value drawn from the seeded generator (not LibTorch's initialisation), so the golden
+        // blob depends on nothing but this code; BatchNorm statistics away from (0, 1) so that folding
+        // matters.
         tch::no_grad(|| {
-            for (name, mut t) in s.nets.vs.variables() {
-                let noise = t.rand_like() - 0.5;
-                if name.ends_with("running_var") {
-                    t.copy_(&(noise.abs() * 2.0 + 0.3));
-                } else if name.ends_with("running_mean") || name.contains(".bn.") {
-                    let _ = t.g_add_(&(noise * 0.4));
-                } else {
-                    let _ = t.g_add_(&(noise * 0.1));
-                }
+            // Sorted: the var store's map has no fixed order, the draws must.
+            let vars: std::collections::BTreeMap<String, tch::Tensor> = s.nets.vs.variables().into_iter().collect();
+            for (name, mut t) in vars {
+                let size = t.size();
+                let fan_in = (t.numel() / (size[0].max(1) as usize)).max(1) as f32;
+                let (offset, spread) = match name.rsplit('.').next() {
+                    Some("running_var") => (1.2, 1.6),
+                    Some("running_mean") => (0.0, 0.8),
+                    Some("weight") if name.contains(".bn.") => (1.0, 0.8),
+                    Some("weight") => (0.0, 5.0 / fan_in.sqrt()),
+                    _ => (0.0, 0.4),
+                };
+                let values: Vec<f32> = (0..t.numel()).map(|_| offset + spread * rng.random_range(-0.5..0.5)).collect();
+                t.copy_(&tch::Tensor::from_slice(&values).view(size.as_slice()));
             }
         });
         s.checkpoint().save(path).unwrap();
@@ -491,9 +501,52 @@ mod tests {
                 worst = a.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
             }
         }
-        // About 30 int8 layers with two recurrent ConvGRUs: measured 0.043 on this net (11 LSB of the
+        // About 30 int8 layers with two recurrent ConvGRUs: measured 0.038 on this net (5 LSB of the
         // tanh output); the quick student's held-out figure is in docs/results.md.
         assert!(worst < 0.1, "worst |fixed − float| {worst}");
+
+        // The golden vectors the core checks on every target: the exporter writes the same bytes, and
+        // the deployed step gives the same actions (`EVPILOT_BLESS=1` rewrites them).
+        let golden = golden_text(&bytes, &episodes, pilot.student(), scaling);
+        let dir_golden = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../firmware/core/tests/golden");
+        let (blob_path, text_path) = (dir_golden.join("tiny-student.evb"), dir_golden.join("tiny-student.txt"));
+        if std::env::var_os("EVPILOT_BLESS").is_some() {
+            std::fs::write(&blob_path, &bytes).unwrap();
+            std::fs::write(&text_path, &golden).unwrap();
+        }
+        assert!(std::fs::read(&blob_path).unwrap() == bytes, "the exporter no longer writes the golden blob");
+        assert!(
+            std::fs::read_to_string(&text_path).unwrap() == golden,
+            "the deployed step no longer gives the golden actions"
+        );
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The golden-vector file of `firmware/core/tests/golden.rs`: per step whether it starts a
+    /// sequence, the event counts, the deployed vector and the action (as `f32` bit patterns).
+    fn golden_text(
+        bytes: &[u8],
+        episodes: &[Vec<(Vec<u16>, Vec<f32>)>],
+        student: &Student,
+        scaling: evpilot_core::ActionScaling,
+    ) -> String {
+        let blob = Blob::parse(bytes).unwrap();
+        let mut arena = vec![0i8; blob.arena_len];
+        let mut policy = Policy::new(blob, &mut arena, scaling).unwrap();
+        let mut scratch = vec![0i8; HWC.iter().product()];
+        let hex = |v: &[f32]| v.iter().map(|x| format!("{:08x}", x.to_bits())).collect::<Vec<_>>().join(" ");
+        let mut out = String::from("evpilot-golden-v1\n");
+        for ep in episodes {
+            policy.reset();
+            for (k, (counts, obs)) in ep.iter().enumerate() {
+                let v = student.deployed_vector(obs);
+                let (a, _) =
+                    policy.step(counts, &mut scratch, [v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]).unwrap();
+                let counts: Vec<String> = counts.iter().map(u16::to_string).collect();
+                out.push_str(&format!("step {}\ncounts {}\n", u8::from(k == 0), counts.join(" ")));
+                out.push_str(&format!("vector {}\naction {}\n", hex(&v), hex(&a)));
+            }
+        }
+        out
     }
 }

@@ -1,0 +1,64 @@
+//! Golden vectors: an exported student blob (`golden/tiny-student.evb`, written by the exporter's
+//! test in `host/cli/src/export_cmd.rs`) and, per step, the event counts, the deployed vector and the
+//! action the deployed step gave on x86-64 (`golden/tiny-student.txt`, `f32` bit patterns). This test
+//! runs natively and under `qemu-aarch64` (`.ci/run`): the same bytes in must give the same bits out on
+//! every target.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use evpilot_core::ActionScaling;
+use evpilot_core::blob::Blob;
+use evpilot_core::policy::Policy;
+
+struct Step {
+    starts: bool,
+    counts: Vec<u16>,
+    vector: Vec<f32>,
+    action: [f32; 4],
+}
+
+fn floats(hex: &str) -> Vec<f32> {
+    hex.split_whitespace().map(|h| f32::from_bits(u32::from_str_radix(h, 16).unwrap())).collect()
+}
+
+fn steps(text: &str) -> Vec<Step> {
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("evpilot-golden-v1"));
+    let mut out = Vec::new();
+    let field = |line: Option<&str>, key: &str| -> String {
+        let line = line.unwrap_or_else(|| panic!("missing `{key}`"));
+        line.strip_prefix(key).unwrap_or_else(|| panic!("`{line}` should start with `{key}`")).trim().to_owned()
+    };
+    while let Some(line) = lines.next() {
+        let starts = field(Some(line), "step") == "1";
+        let counts = field(lines.next(), "counts").split_whitespace().map(|c| c.parse().unwrap()).collect();
+        let vector = floats(&field(lines.next(), "vector"));
+        let a = floats(&field(lines.next(), "action"));
+        out.push(Step { starts, counts, vector, action: [a[0], a[1], a[2], a[3]] });
+    }
+    out
+}
+
+#[test]
+fn the_exported_student_gives_the_golden_actions_bit_for_bit() {
+    let bytes = include_bytes!("golden/tiny-student.evb");
+    let steps = steps(include_str!("golden/tiny-student.txt"));
+    assert!(steps.len() >= 8 && steps.iter().filter(|s| s.starts).count() >= 2, "several sequences");
+    let blob = Blob::parse(bytes).unwrap();
+    let mut arena = vec![0i8; blob.arena_len];
+    // The scaling does not change the action; any valid one will do.
+    let scaling = ActionScaling::for_platform(0.752, 34.0, [6.0, 6.0, 2.0]);
+    let mut policy = Policy::new(blob, &mut arena, scaling).unwrap();
+    let mut scratch = vec![0i8; steps[0].counts.len()];
+    let mut distinct = std::collections::BTreeSet::new();
+    for (i, s) in steps.iter().enumerate() {
+        if s.starts {
+            policy.reset();
+        }
+        let v = &s.vector;
+        let (action, _) =
+            policy.step(&s.counts, &mut scratch, [v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]).unwrap();
+        assert_eq!(action.map(f32::to_bits), s.action.map(f32::to_bits), "step {i}");
+        distinct.insert(action.map(f32::to_bits));
+    }
+    assert!(distinct.len() > steps.len() / 2, "the golden actions vary ({} distinct)", distinct.len());
+}
