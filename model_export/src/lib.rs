@@ -5,6 +5,7 @@
 pub mod blob_writer;
 pub mod graph;
 pub mod lower;
+pub mod onnx;
 pub mod quantize;
 pub mod student;
 

@@ -39,6 +39,9 @@ pub struct ExportArgs {
     /// Blob to write; default `runs/<name>/export/model.evb` (an `export.json` report goes beside it).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also write the float network as ONNX (for onnxruntime / TensorRT; interface in docs/formats.md).
+    #[arg(long)]
+    pub onnx: Option<PathBuf>,
     /// Training shards whose episodes calibrate the activation ranges.
     #[arg(long, default_value_t = 2)]
     pub calibration_shards: usize,
@@ -288,14 +291,17 @@ pub fn run(args: &ExportArgs) -> Result<()> {
     };
     let out = args.out.clone().unwrap_or_else(|| run_dir.join("export").join("model.evb"));
     let shards = (args.calibration_shards, args.check_shards);
-    let report = export(&cfg, &run_dir, &checkpoint, &out, shards, args.sensitivity)?;
+    let report = export(&cfg, &run_dir, &checkpoint, &out, shards, args.sensitivity, args.onnx.as_deref())?;
     print!("{}", report_text(&report, &out));
+    if let Some(path) = &args.onnx {
+        println!("wrote {} (float ONNX, opset {})", path.display(), evpilot_export::onnx::OPSET);
+    }
     Ok(())
 }
 
 /// Exports `checkpoint` to the blob `out` (and `export.json` beside it), calibrating on `shards.0`
 /// training shards and checking on `shards.1` held-out shards of the run's dataset (and measuring the
-/// per-kind sensitivity if asked).
+/// per-kind sensitivity if asked); also the float ONNX model to `onnx` if given.
 pub fn export(
     cfg: &PipelineConfig,
     run_dir: &Path,
@@ -303,6 +309,7 @@ pub fn export(
     out: &Path,
     (calibration_shards, check_shards): (usize, usize),
     with_sensitivity: bool,
+    onnx: Option<&Path>,
 ) -> Result<ExportReport> {
     if calibration_shards == 0 || check_shards == 0 {
         bail!("--calibration-shards and --check-shards must be ≥ 1");
@@ -313,6 +320,10 @@ pub fn export(
     let weights = Weights::from_safetensors(&bytes).with_context(|| checkpoint.display().to_string())?;
     let graph = student_graph(&weights, &student_arch(student))
         .with_context(|| format!("building the export graph of {}", checkpoint.display()))?;
+    if let Some(path) = onnx {
+        let name = checkpoint.file_stem().map_or("student".into(), |s| s.to_string_lossy().into_owned());
+        write_atomic(path, &evpilot_export::onnx::to_onnx(&graph, &name)?)?;
+    }
 
     let ds = Dataset::open(&run_dir.join("dataset")).context("the run's dataset calibrates the export")?;
     if ds.manifest.shapes.events_hwc != student.shapes.events_hwc {
@@ -483,6 +494,30 @@ mod tests {
             }
         }
         assert!(float.iter().flatten().any(|a| a.abs() > 0.1), "a degenerate student hides errors");
+
+        // The ONNX export under onnxruntime (the real peer), its states fed back step by step.
+        let onnx = dir.join("student.onnx");
+        std::fs::write(&onnx, evpilot_export::onnx::to_onnx(&graph, "tiny-student").unwrap()).unwrap();
+        let feed: Vec<Vec<serde_json::Value>> = episodes
+            .iter()
+            .map(|ep| {
+                ep.iter()
+                    .map(|(c, obs)| serde_json::json!({"input0": events(c), "input1": pilot.student().deployed_vector(obs)}))
+                    .collect()
+            })
+            .collect();
+        let lines = evpilot_tests::python_peer(
+            "onnx_ort.py",
+            &[onnx.display().to_string()],
+            &serde_json::json!({ "episodes": feed }).to_string(),
+        );
+        assert_eq!(lines.len(), float.len());
+        for (line, want) in lines.iter().zip(&float) {
+            let got: Vec<f32> = serde_json::from_str(line).unwrap();
+            for k in 0..4 {
+                assert!((got[k] - want[k]).abs() < 1e-4, "onnxruntime {got:?} vs float graph {want:?}");
+            }
+        }
 
         // The blob through the deployed step, on the same episodes (calibrated on them).
         let bytes = evpilot_export::lower::lower(&graph, &ranges, 1).unwrap();
