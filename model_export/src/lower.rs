@@ -6,7 +6,7 @@
 
 use evpilot_core::blob::OpCode;
 use evpilot_core::kernels::ADD_LEFT_SHIFT;
-use evpilot_core::quant::{QuantError, Requant};
+use evpilot_core::quant::QuantError;
 use thiserror::Error;
 
 use crate::blob_writer::{BlobBuilder, BlobWriteError};
@@ -63,7 +63,7 @@ pub fn lower(graph: &Graph, ranges: &Ranges, model_hash: u64) -> Result<Vec<u8>,
             _ => b.activation(hwc, q[id].scale, q[id].zero_point),
         };
         tensor.push(t);
-        let rq = |m: f64| Requant::from_real(m).map_err(|why| LowerError::Requant { node: id, why });
+        let rq = |m: f64| quantize::requant(m).map_err(|why| LowerError::Requant { node: id, why });
         let pre = f64::from(1u32 << ADD_LEFT_SHIFT);
         let s = |k: usize| f64::from(q[k].scale);
         let full = (-128i8, 127i8);
@@ -80,12 +80,19 @@ pub fn lower(graph: &Graph, ranges: &Ranges, model_hash: u64) -> Result<Vec<u8>,
                 let (wq, ws) = quantize::quantize_weights_per_channel(w, oc);
                 let table = quantize::requant_table(q[*x].scale, &ws, q[id].scale)
                     .map_err(|why| LowerError::Requant { node: id, why })?;
-                let dims = [oc, kernel[0], kernel[1], node_channels(graph, *x) / groups];
+                let ic = node_channels(graph, *x) / groups;
+                // Plain pointwise convolutions go `[in][out]` (layout 1): the core's fast pointwise kernel.
+                let pointwise = *kernel == [1, 1] && *stride == [1, 1] && *pad == [0, 0] && *groups == 1;
+                let (dims, wq) = if pointwise {
+                    ([ic, 1, 1, oc], (0..ic * oc).map(|k| wq[(k % oc) * ic + k / oc]).collect())
+                } else {
+                    ([oc, kernel[0], kernel[1], ic], wq)
+                };
                 let dims: Vec<u16> = dims.iter().map(|&d| u16_of(id, d)).collect::<Result<_, _>>()?;
                 let tw = b.weights(&dims, &wq);
                 let tb = b.bias(&quantize::quantize_bias(bias, q[*x].scale, &ws));
                 let tq = b.requant(&table);
-                let p = [kernel[0], kernel[1], stride[0], stride[1], pad[0], pad[1], *groups, 0];
+                let p = [kernel[0], kernel[1], stride[0], stride[1], pad[0], pad[1], *groups, usize::from(pointwise)];
                 let params = p.map(|v| u16::try_from(v).unwrap_or(u16::MAX));
                 b.op(OpCode::Conv2d, clamp(*relu, q[id]), &[tensor[*x], tw, tb, tq], t, params);
             }

@@ -58,12 +58,19 @@ pub fn quantize_bias(b: &[f32], input_scale: f32, weight_scales: &[f32]) -> Vec<
         .collect()
 }
 
+/// The requantisation of real multiplier `m`; one below the core's smallest (2^-32, far under an
+/// output step for any int32 accumulator) becomes 0 — a dead input (a calibrated range of only zeros)
+/// feeding a live layer.
+pub fn requant(m: f64) -> Result<Requant, QuantError> {
+    if (0.0..f64::powi(2.0, -32)).contains(&m) {
+        return Ok(Requant { multiplier: 0, shift: 0 });
+    }
+    Requant::from_real(m)
+}
+
 /// Requantisation multipliers `s_in · s_w[c] / s_out` per output channel.
 pub fn requant_table(input_scale: f32, weight_scales: &[f32], output_scale: f32) -> Result<Vec<Requant>, QuantError> {
-    weight_scales
-        .iter()
-        .map(|s| Requant::from_real(f64::from(input_scale) * f64::from(*s) / f64::from(output_scale)))
-        .collect()
+    weight_scales.iter().map(|s| requant(f64::from(input_scale) * f64::from(*s) / f64::from(output_scale))).collect()
 }
 
 /// Folds an inference-mode BatchNorm (`γ (x − μ)/√(σ² + ε) + β` per output channel) into the preceding

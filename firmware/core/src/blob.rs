@@ -13,7 +13,7 @@ use core::ops::Range;
 
 use crc::{CRC_32_ISO_HDLC, Crc};
 
-use crate::kernels::{self, Conv2d, FullyConnected, Operand};
+use crate::kernels::{self, Conv2d, FullyConnected, Operand, Pointwise};
 use crate::quant::Requant;
 
 /// File magic.
@@ -31,7 +31,7 @@ pub const OP_LEN: usize = 48;
 /// Most tensors or ops a blob may declare.
 pub const MAX_RECORDS: usize = 4096;
 /// Most output channels an op may have (bias and requantisation are staged on the stack).
-pub const MAX_CHANNELS: usize = 2048;
+pub const MAX_CHANNELS: usize = kernels::MAX_OUT_CHANNELS;
 
 static CRC32: Crc<u32> = Crc::<u32>::new(&CRC_32_ISO_HDLC);
 
@@ -175,7 +175,8 @@ impl InputNorm<'_> {
 /// Op codes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OpCode {
-    /// `inputs = [x, weights, bias, requant]`, params `[kh, kw, sh, sw, pad_top, pad_left, groups]`.
+    /// `inputs = [x, weights, bias, requant]`, params `[kh, kw, sh, sw, pad_top, pad_left, groups,
+    /// layout]`; weight layout 0 `[out][kh][kw][in / groups]`, 1 `[in][out]` (plain pointwise only).
     Conv2d,
     /// `inputs = [x, weights, bias, requant]`.
     FullyConnected,
@@ -451,7 +452,19 @@ impl<'a> Blob<'a> {
                     OpCode::Conv2d => self.conv(&op, &x, &out).is_some_and(|c| {
                         let [kh, kw] = c.kernel_hw;
                         let weights = [kh, kw, c.in_hwc[2] / c.groups].iter().try_fold(oc, |a, &d| a.checked_mul(d));
-                        weights == Some(w.elems())
+                        // Layout 1 (`[in][out]`) is for plain pointwise convolutions only.
+                        let layout_ok = match op.params[7] {
+                            0 => true,
+                            1 => {
+                                c.kernel_hw == [1, 1]
+                                    && c.stride_hw == [1, 1]
+                                    && c.pad_tl == [0, 0]
+                                    && c.groups == 1
+                                    && c.in_hwc[..2] == c.out_hwc[..2]
+                            }
+                            _ => false,
+                        };
+                        weights == Some(w.elems()) && layout_ok
                     }),
                     _ => out.elems() == oc && x.elems().checked_mul(oc) == Some(w.elems()),
                 };
@@ -506,7 +519,9 @@ impl<'a> Blob<'a> {
         // Every output window starts inside the (top/left padded) input.
         let starts_inside =
             |o: usize, s: usize, i: usize, pad: usize| (o - 1).checked_mul(s).is_some_and(|v| v < i + pad);
+        let depthwise_fits = !(g == ic && g == oc) || p[0] * p[1] <= kernels::MAX_DEPTHWISE_TAPS;
         let ok = g >= 1
+            && depthwise_fits
             && ic % g == 0
             && oc % g == 0
             && p[0] >= 1
@@ -613,7 +628,19 @@ impl<'a> Blob<'a> {
                 let nq = self.requant_table(&q, &mut rq)?;
                 let weights = as_i8(self.const_bytes(&w));
                 let input = read(x.range())?;
-                if op.code == OpCode::Conv2d {
+                if op.code == OpCode::Conv2d && op.params[7] == 1 {
+                    let [h, w, c] = x.hwc();
+                    let pw = Pointwise {
+                        pixels: h * w,
+                        in_c: c,
+                        out_c: out_t.hwc()[2],
+                        input_zp: x.zero_point,
+                        output_zp: out_t.zero_point,
+                        act_min: op.act_min,
+                        act_max: op.act_max,
+                    };
+                    pw.run(input, weights, &bias[..n], &rq[..nq], out).ok()
+                } else if op.code == OpCode::Conv2d {
                     self.conv(&op, &x, &out_t)?.run(input, weights, &bias[..n], &rq[..nq], out).ok()
                 } else {
                     let fc = FullyConnected {

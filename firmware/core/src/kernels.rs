@@ -91,26 +91,199 @@ impl Conv2d {
         check(product(&[oh, ow, oc]) == Some(out.len()), "output")?;
         check(product(&[oc, kh, kw, ic / g]) == Some(weights.len()), "weights")?;
         check(bias.len() == oc && requant.len() == oc, "bias or requant")?;
+        check(oc <= MAX_OUT_CHANNELS, "output channels")?;
         let (icg, ocg) = (ic / g, oc / g);
+        let row_len = kh * kw * icg;
+        if g == ic && g == oc {
+            check(kh * kw <= MAX_DEPTHWISE_TAPS, "depthwise kernel size")?;
+            self.run_depthwise(input, weights, bias, requant, out);
+            return Ok(());
+        }
+        // acc = bias + Σ (x − zp)·w = bias − zp·Σw + Σ x·w (exact in wrapping i32): with the zero
+        // point folded into the bias, the inner loops are plain int8 dot products. Padding taps are
+        // skipped, so a border output subtracts zp·Σw over its valid taps only.
+        let zp = self.input_zp;
+        let mut folded = [0i32; MAX_OUT_CHANNELS];
+        for (o, f) in folded.iter_mut().enumerate().take(oc) {
+            *f = bias[o].wrapping_sub(zp.wrapping_mul(sum_i8(&weights[o * row_len..][..row_len])));
+        }
         let [pt, pl] = self.pad_tl;
         for oy in 0..oh {
+            let y0 = oy * sh;
+            let (ky_lo, ky_hi) = (pt.saturating_sub(y0), kh.min((ih + pt).saturating_sub(y0)));
             for ox in 0..ow {
-                for o in 0..oc {
+                let x0 = ox * sw;
+                let (kx_lo, kx_hi) = (pl.saturating_sub(x0), kw.min((iw + pl).saturating_sub(x0)));
+                let full = ky_lo == 0 && ky_hi == kh && kx_lo == 0 && kx_hi == kw;
+                let dst = &mut out[(oy * ow + ox) * oc..][..oc];
+                for (o, d) in dst.iter_mut().enumerate() {
                     let group = o / ocg;
-                    let mut acc = bias[o];
-                    for ky in 0..kh {
-                        let Some(y) = (oy * sh + ky).checked_sub(pt).filter(|&y| y < ih) else { continue };
-                        for kx in 0..kw {
-                            let Some(x) = (ox * sw + kx).checked_sub(pl).filter(|&x| x < iw) else { continue };
-                            let src = &input[(y * iw + x) * ic + group * icg..][..icg];
-                            let wts = &weights[((o * kh + ky) * kw + kx) * icg..][..icg];
-                            for (&a, &w) in src.iter().zip(wts) {
-                                acc = acc.wrapping_add((i32::from(a) - self.input_zp) * i32::from(w));
+                    let wrow = &weights[o * row_len..][..row_len];
+                    let (mut acc, mut valid_w) = (folded[o], 0i32);
+                    for ky in ky_lo..ky_hi {
+                        let y = y0 + ky - pt;
+                        if g == 1 {
+                            // The valid taps of a row and their channels are one contiguous run.
+                            let n = kx_hi.saturating_sub(kx_lo) * ic;
+                            if n == 0 {
+                                continue;
+                            }
+                            let src = &input[(y * iw + x0 + kx_lo - pl) * ic..][..n];
+                            let w = &wrow[(ky * kw + kx_lo) * icg..][..n];
+                            acc = acc.wrapping_add(dot_i8(src, w));
+                            if !full {
+                                valid_w = valid_w.wrapping_add(sum_i8(w));
+                            }
+                        } else {
+                            for kx in kx_lo..kx_hi {
+                                let src = &input[(y * iw + x0 + kx - pl) * ic + group * icg..][..icg];
+                                let w = &wrow[(ky * kw + kx) * icg..][..icg];
+                                acc = acc.wrapping_add(dot_i8(src, w));
+                                if !full {
+                                    valid_w = valid_w.wrapping_add(sum_i8(w));
+                                }
                             }
                         }
                     }
-                    out[(oy * ow + ox) * oc + o] = to_i8(requant[o], acc, self.output_zp, self.act_min, self.act_max);
+                    if !full {
+                        // folded subtracted zp·Σw over every tap; add back the padding taps' share.
+                        let all_w = sum_i8(wrow);
+                        acc = acc.wrapping_add(zp.wrapping_mul(all_w.wrapping_sub(valid_w)));
+                    }
+                    *d = to_i8(requant[o], acc, self.output_zp, self.act_min, self.act_max);
                 }
+            }
+        }
+        Ok(())
+    }
+
+    /// Depthwise (`groups == in_c == out_c`): channels in blocks of [`DEPTHWISE_BLOCK`], the block's
+    /// weights transposed to `[tap][channel]` on the stack so every tap is one vectorisable pass.
+    fn run_depthwise(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        let [ih, iw, c] = self.in_hwc;
+        let [oh, ow, _] = self.out_hwc;
+        let [kh, kw] = self.kernel_hw;
+        let [sh, sw] = self.stride_hw;
+        let [pt, pl] = self.pad_tl;
+        let kk = kh * kw;
+        let zp = self.input_zp;
+        let mut wt = [0i32; DEPTHWISE_BLOCK * MAX_DEPTHWISE_TAPS];
+        let mut acc = [0i32; DEPTHWISE_BLOCK];
+        let mut c0 = 0;
+        while c0 < c {
+            let n = DEPTHWISE_BLOCK.min(c - c0);
+            let taps = kk.min(MAX_DEPTHWISE_TAPS);
+            for t in 0..taps {
+                for j in 0..n {
+                    wt[t * DEPTHWISE_BLOCK + j] = i32::from(weights[(c0 + j) * kk + t]);
+                }
+            }
+            for oy in 0..oh {
+                let y0 = oy * sh;
+                let (ky_lo, ky_hi) = (pt.saturating_sub(y0), kh.min((ih + pt).saturating_sub(y0)));
+                for ox in 0..ow {
+                    let x0 = ox * sw;
+                    let (kx_lo, kx_hi) = (pl.saturating_sub(x0), kw.min((iw + pl).saturating_sub(x0)));
+                    let acc = &mut acc[..n];
+                    acc.copy_from_slice(&bias[c0..c0 + n]);
+                    for ky in ky_lo..ky_hi {
+                        for kx in kx_lo..kx_hi {
+                            let t = ky * kw + kx;
+                            let src = &input[((y0 + ky - pt) * iw + x0 + kx - pl) * c + c0..][..n];
+                            let w = &wt[t * DEPTHWISE_BLOCK..][..n];
+                            for ((a, &x), &w) in acc.iter_mut().zip(src).zip(w) {
+                                *a = a.wrapping_add((i32::from(x) - zp) * w);
+                            }
+                        }
+                    }
+                    let dst = &mut out[(oy * ow + ox) * c + c0..][..n];
+                    for (j, (d, &a)) in dst.iter_mut().zip(acc.iter()).enumerate() {
+                        *d = to_i8(requant[c0 + j], a, self.output_zp, self.act_min, self.act_max);
+                    }
+                }
+            }
+            c0 += n;
+        }
+    }
+}
+
+/// Most output channels a convolution may have (its folded biases are staged on the stack).
+pub const MAX_OUT_CHANNELS: usize = 2048;
+/// Channels per block of the depthwise kernel.
+const DEPTHWISE_BLOCK: usize = 64;
+/// Most taps (`kh · kw`) of a depthwise kernel.
+pub const MAX_DEPTHWISE_TAPS: usize = 49;
+
+/// `Σ a·b` over int8 values, wrapping (an int32 accumulator, as the kernels').
+#[inline]
+fn dot_i8(a: &[i8], b: &[i8]) -> i32 {
+    a.iter().zip(b).fold(0i32, |s, (&x, &y)| s.wrapping_add(i32::from(x) * i32::from(y)))
+}
+
+/// `Σ a` over int8 values.
+#[inline]
+fn sum_i8(a: &[i8]) -> i32 {
+    a.iter().fold(0i32, |s, &x| s.wrapping_add(i32::from(x)))
+}
+
+/// A pointwise (1×1, stride 1, no padding, one group) convolution with weights stored `[in][out]`, so
+/// that each input value updates every output channel in one contiguous pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Pointwise {
+    /// Pixels (`h · w`).
+    pub pixels: usize,
+    /// Input channels.
+    pub in_c: usize,
+    /// Output channels.
+    pub out_c: usize,
+    /// Input zero point.
+    pub input_zp: i32,
+    /// Output zero point.
+    pub output_zp: i32,
+    /// Output clamp low (fused activation).
+    pub act_min: i8,
+    /// Output clamp high.
+    pub act_max: i8,
+}
+
+impl Pointwise {
+    /// Runs the convolution on HWC `input`; `weights` are `[in][out]`, `requant[c]` maps channel `c`'s
+    /// accumulator to the output scale. Same integers as [`Conv2d`] with the `[out][in]` weights.
+    pub fn run(
+        &self,
+        input: &[i8],
+        weights: &[i8],
+        bias: &[i32],
+        requant: &[Requant],
+        out: &mut [i8],
+    ) -> Result<(), KernelError> {
+        let (ic, oc) = (self.in_c, self.out_c);
+        check(zero_point_ok(self.input_zp) && zero_point_ok(self.output_zp), "zero point")?;
+        check(product(&[self.pixels, ic]) == Some(input.len()), "input")?;
+        check(product(&[self.pixels, oc]) == Some(out.len()), "output")?;
+        check(product(&[ic, oc]) == Some(weights.len()), "weights")?;
+        check(bias.len() == oc && requant.len() == oc && oc <= MAX_OUT_CHANNELS, "bias or requant")?;
+        // The zero point folded into the bias: bias − zp·Σ_i w[i][o].
+        let mut folded = [0i32; MAX_OUT_CHANNELS];
+        let folded = &mut folded[..oc];
+        folded.copy_from_slice(bias);
+        for row in weights.chunks_exact(oc) {
+            for (f, &w) in folded.iter_mut().zip(row) {
+                *f = f.wrapping_sub(self.input_zp.wrapping_mul(i32::from(w)));
+            }
+        }
+        let mut acc = [0i32; MAX_OUT_CHANNELS];
+        let acc = &mut acc[..oc];
+        for (x, dst) in input.chunks_exact(ic).zip(out.chunks_exact_mut(oc)) {
+            acc.copy_from_slice(folded);
+            for (&xi, row) in x.iter().zip(weights.chunks_exact(oc)) {
+                let xi = i32::from(xi);
+                for (a, &w) in acc.iter_mut().zip(row) {
+                    *a = a.wrapping_add(xi * i32::from(w));
+                }
+            }
+            for ((d, &a), &rq) in dst.iter_mut().zip(acc.iter()).zip(requant) {
+                *d = to_i8(rq, a, self.output_zp, self.act_min, self.act_max);
             }
         }
         Ok(())
@@ -151,10 +324,8 @@ impl FullyConnected {
         check(bias.len() == self.out_len && requant.len() == self.out_len, "bias or requant")?;
         for (j, o) in out.iter_mut().enumerate() {
             let row = &weights[j * self.in_len..][..self.in_len];
-            let acc = row
-                .iter()
-                .zip(input)
-                .fold(bias[j], |acc, (&w, &a)| acc.wrapping_add((i32::from(a) - self.input_zp) * i32::from(w)));
+            // Σ (x − zp)·w = Σ x·w − zp·Σw, exact in wrapping i32.
+            let acc = bias[j].wrapping_add(dot_i8(input, row)).wrapping_sub(self.input_zp.wrapping_mul(sum_i8(row)));
             *o = to_i8(requant[j], acc, self.output_zp, self.act_min, self.act_max);
         }
         Ok(())
@@ -365,6 +536,88 @@ mod tests {
             output_zp: 0,
             act_min: -128,
             act_max: 127,
+        }
+    }
+
+    /// The convolution written as directly as possible (every tap, padding as the zero point): the
+    /// optimised kernel must give exactly its integers.
+    fn conv_direct(p: &Conv2d, x: &[i8], w: &[i8], bias: &[i32], rq: &[Requant]) -> std::vec::Vec<i8> {
+        let ([ih, iw, ic], [oh, ow, oc], [kh, kw]) = (p.in_hwc, p.out_hwc, p.kernel_hw);
+        let (icg, ocg) = (ic / p.groups, oc / p.groups);
+        let mut out = std::vec![0i8; oh * ow * oc];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                for o in 0..oc {
+                    let mut acc = bias[o];
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let y = (oy * p.stride_hw[0] + ky) as isize - p.pad_tl[0] as isize;
+                            let xx = (ox * p.stride_hw[1] + kx) as isize - p.pad_tl[1] as isize;
+                            for i in 0..icg {
+                                let a = if (0..ih as isize).contains(&y) && (0..iw as isize).contains(&xx) {
+                                    i32::from(x[(y as usize * iw + xx as usize) * ic + (o / ocg) * icg + i])
+                                } else {
+                                    p.input_zp
+                                };
+                                acc = acc.wrapping_add((a - p.input_zp) * i32::from(w[((o * kh + ky) * kw + kx) * icg + i]));
+                            }
+                        }
+                    }
+                    out[(oy * ow + ox) * oc + o] = to_i8(rq[o], acc, p.output_zp, p.act_min, p.act_max);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn conv2d_equals_the_direct_loop_exactly() {
+        let mut rng = Rng(99);
+        // (input, out_c, kernel, stride, pad, groups): borders, windows wholly in padding (pad ≥ k),
+        // groups, depthwise with and without a multiplier, more channels than a depthwise block.
+        let cases = [
+            ([7, 9, 3], 8, 3, 1, 1, 1),
+            ([8, 8, 4], 6, 3, 2, 1, 1),
+            ([6, 5, 8], 8, 3, 1, 1, 8),
+            ([6, 6, 8], 16, 3, 2, 1, 8),
+            ([5, 5, 6], 9, 1, 1, 0, 3),
+            ([4, 4, 16], 5, 1, 1, 0, 1),
+            ([9, 7, 2], 4, 5, 2, 2, 2),
+            ([3, 3, 4], 4, 1, 1, 2, 1),
+            ([5, 4, 130], 130, 5, 2, 2, 130),
+            ([2, 3, 5], 7, 3, 1, 3, 1),
+        ];
+        for (k, &(hwc, oc, kernel, stride, pad, groups)) in cases.iter().enumerate() {
+            let p = Conv2d { input_zp: k as i32 * 7 - 30, output_zp: 2, act_min: -100, ..conv(hwc, oc, kernel, stride, pad, groups) };
+            let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
+            let w: std::vec::Vec<i8> = (0..p.weight_len()).map(|_| rng.i8()).collect();
+            let bias: std::vec::Vec<i32> = (0..oc).map(|_| rng.i8() as i32 * 300).collect();
+            let rq: std::vec::Vec<Requant> = (0..oc).map(|_| Requant::from_real(rng.uniform(1e-4, 3e-3)).unwrap()).collect();
+            let mut out = std::vec![0i8; p.out_hwc.iter().product()];
+            p.run(&x, &w, &bias, &rq, &mut out).unwrap();
+            assert_eq!(out, conv_direct(&p, &x, &w, &bias, &rq), "case {k}");
+            assert!(out.iter().any(|&v| v != out[0]), "case {k} is degenerate");
+        }
+    }
+
+    #[test]
+    fn pointwise_with_transposed_weights_equals_the_conv() {
+        let mut rng = Rng(7);
+        for (hwc, oc) in [([3, 5, 8], 48), ([2, 2, 130], 7), ([4, 1, 1], 3)] {
+            let p = Conv2d { input_zp: -17, output_zp: 4, act_min: -90, ..conv(hwc, oc, 1, 1, 0, 1) };
+            let ic = hwc[2];
+            let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
+            let w: std::vec::Vec<i8> = (0..oc * ic).map(|_| rng.i8()).collect();
+            let w_io: std::vec::Vec<i8> = (0..ic * oc).map(|k| w[(k % oc) * ic + k / oc]).collect();
+            let bias: std::vec::Vec<i32> = (0..oc).map(|_| rng.i8() as i32 * 100).collect();
+            let rq: std::vec::Vec<Requant> = (0..oc).map(|_| Requant::from_real(rng.uniform(1e-3, 1e-2)).unwrap()).collect();
+            let mut want = std::vec![0i8; hwc[0] * hwc[1] * oc];
+            p.run(&x, &w, &bias, &rq, &mut want).unwrap();
+            let pw = Pointwise { pixels: hwc[0] * hwc[1], in_c: ic, out_c: oc, input_zp: -17, output_zp: 4, act_min: -90, act_max: 127 };
+            let mut got = std::vec![0i8; want.len()];
+            pw.run(&x, &w_io, &bias, &rq, &mut got).unwrap();
+            assert_eq!(got, want);
+            assert_eq!(pw.run(&x[1..], &w_io, &bias, &rq, &mut got), Err(KernelError { what: "input" }));
         }
     }
 

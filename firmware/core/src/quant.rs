@@ -98,10 +98,18 @@ impl Requant {
     }
 }
 
-/// `requant.apply(acc) + zero_point`, clamped to `[lo, hi]` and narrowed to `i8`.
+/// `requant.apply(acc) + zero_point`, clamped to `[lo, hi]` and narrowed to `i8`. Evaluated in `i64`
+/// without the intermediate saturations, which can only move a value that the final clamp pins to
+/// `lo` or `hi` anyway, so the result is the same.
 #[inline]
 pub fn to_i8(requant: Requant, acc: i32, zero_point: i32, lo: i8, hi: i8) -> i8 {
-    requant.apply(acc).saturating_add(zero_point).clamp(i32::from(lo), i32::from(hi)) as i8
+    let right = 31 - requant.shift;
+    let scaled = if (1..=62).contains(&right) {
+        (i64::from(acc) * i64::from(requant.multiplier) + (1i64 << (right - 1))) >> right
+    } else {
+        0
+    };
+    (scaled + i64::from(zero_point)).clamp(i64::from(lo), i64::from(hi)) as i8
 }
 
 #[cfg(test)]
@@ -137,6 +145,19 @@ mod tests {
                 let exact = (i128::from(acc) * i128::from(r.multiplier) + (1i128 << (right - 1))) >> right;
                 let exact = exact.clamp(i128::from(i32::MIN), i128::from(i32::MAX)) as i32;
                 assert_eq!(r.apply(acc), exact, "m {m} acc {acc}");
+            }
+        }
+    }
+
+    #[test]
+    fn to_i8_equals_apply_then_saturate() {
+        for &m in &[0.3, 0.9999, 1.7, 0.0123, 17.5, 3e5] {
+            let r = Requant::from_real(m).unwrap();
+            for acc in [i32::MIN, -2_000_000_000, -77_777, -300, -1, 0, 1, 255, 12_345, 2_000_000_000, i32::MAX] {
+                for (zp, lo, hi) in [(0, -128, 127), (-128, -128, 127), (127, 0, 127), (5, -100, 6)] {
+                    let want = r.apply(acc).saturating_add(zp).clamp(i32::from(lo), i32::from(hi)) as i8;
+                    assert_eq!(to_i8(r, acc, zp, lo, hi), want, "m {m} acc {acc} zp {zp}");
+                }
             }
         }
     }

@@ -4,6 +4,7 @@
 mod alloc_meter;
 mod bench;
 mod bench_events;
+mod bench_infer;
 mod bench_ppo;
 mod bench_render;
 mod dagger_cmd;
@@ -93,6 +94,8 @@ enum BenchCommand {
     Render(bench_render::BenchRenderArgs),
     /// PPO env-steps/s with the learner, split sim / rollout inference / update, Rust vs LibTorch inference.
     Ppo(bench_ppo::BenchPpoArgs),
+    /// Latency of one fixed-point policy step (quick and paper students) beside onnxruntime on one core.
+    Infer(bench_infer::BenchInferArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -128,5 +131,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Events(args) } => bench_events::events(&args),
         Command::Bench { what: BenchCommand::Render(args) } => bench_render::render_fps(&args),
         Command::Bench { what: BenchCommand::Ppo(args) } => bench_ppo::ppo(&args),
+        Command::Bench { what: BenchCommand::Infer(args) } => bench_infer::infer(&args),
     }
 }
