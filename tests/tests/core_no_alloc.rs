@@ -1,5 +1,6 @@
 //! `evpilot-core` never allocates: a counting global allocator watches its hot paths (action scaling,
-//! MSP and MAVLink encoding and decoding, int8 kernels) and must see zero allocations.
+//! MSP and MAVLink encoding and decoding, int8 kernels, the blob interpreter and the policy step of
+//! an exported student) and must see zero allocations.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -139,6 +140,29 @@ fn hot_paths_do_not_allocate() {
     assert_eq!(n, 0, "the policy step allocated {n} times");
     assert!(last.is_some());
     assert!(out.iter().all(|&o| o > 0));
+
+    // An exported student (squeeze-excite, pointwise and depthwise kernels, two ConvGRUs with their
+    // state): resets and steps over the golden blob.
+    let bytes = include_bytes!("../../firmware/core/tests/golden/tiny-student.evb");
+    let blob = evpilot_core::blob::Blob::parse(bytes).unwrap_or_else(|e| panic!("{e:?}"));
+    let mut arena = vec![0i8; blob.arena_len];
+    let n_events = blob.tensor(blob.inputs[0]).map_or(0, |t| t.len as usize);
+    let mut policy = evpilot_core::policy::Policy::new(blob, &mut arena, scaling).unwrap_or_else(|e| panic!("{e:?}"));
+    let counts: Vec<u16> = (0..n_events).map(|i| (i % 5) as u16).collect();
+    let mut scratch = vec![0i8; n_events];
+    let state = vec![0.1f32; policy.vector_len() - 7];
+    let mut actions = Vec::with_capacity(20);
+    let n = allocations_in(|| {
+        for k in 0..20 {
+            if k == 10 {
+                policy.reset();
+            }
+            let a = policy.step(&counts, &mut scratch, [1.0, 0.0, 0.0], [0.0, 0.0, 0.0, k as f32 * 0.01], &state);
+            actions.push(a.map(|(a, _)| a).ok());
+        }
+    });
+    assert_eq!(n, 0, "the student's policy step allocated {n} times");
+    assert!(actions.iter().all(Option::is_some));
     // The counter works: a Vec allocates.
     assert!(allocations_in(|| drop(std::hint::black_box(vec![1u8; 10]))) > 0);
 }

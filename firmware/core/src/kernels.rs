@@ -559,7 +559,8 @@ mod tests {
                                 } else {
                                     p.input_zp
                                 };
-                                acc = acc.wrapping_add((a - p.input_zp) * i32::from(w[((o * kh + ky) * kw + kx) * icg + i]));
+                                acc = acc
+                                    .wrapping_add((a - p.input_zp) * i32::from(w[((o * kh + ky) * kw + kx) * icg + i]));
                             }
                         }
                     }
@@ -588,11 +589,17 @@ mod tests {
             ([2, 3, 5], 7, 3, 1, 3, 1),
         ];
         for (k, &(hwc, oc, kernel, stride, pad, groups)) in cases.iter().enumerate() {
-            let p = Conv2d { input_zp: k as i32 * 7 - 30, output_zp: 2, act_min: -100, ..conv(hwc, oc, kernel, stride, pad, groups) };
+            let p = Conv2d {
+                input_zp: k as i32 * 7 - 30,
+                output_zp: 2,
+                act_min: -100,
+                ..conv(hwc, oc, kernel, stride, pad, groups)
+            };
             let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
             let w: std::vec::Vec<i8> = (0..p.weight_len()).map(|_| rng.i8()).collect();
             let bias: std::vec::Vec<i32> = (0..oc).map(|_| rng.i8() as i32 * 300).collect();
-            let rq: std::vec::Vec<Requant> = (0..oc).map(|_| Requant::from_real(rng.uniform(1e-4, 3e-3)).unwrap()).collect();
+            let rq: std::vec::Vec<Requant> =
+                (0..oc).map(|_| Requant::from_real(rng.uniform(1e-4, 3e-3)).unwrap()).collect();
             let mut out = std::vec![0i8; p.out_hwc.iter().product()];
             p.run(&x, &w, &bias, &rq, &mut out).unwrap();
             assert_eq!(out, conv_direct(&p, &x, &w, &bias, &rq), "case {k}");
@@ -610,10 +617,19 @@ mod tests {
             let w: std::vec::Vec<i8> = (0..oc * ic).map(|_| rng.i8()).collect();
             let w_io: std::vec::Vec<i8> = (0..ic * oc).map(|k| w[(k % oc) * ic + k / oc]).collect();
             let bias: std::vec::Vec<i32> = (0..oc).map(|_| rng.i8() as i32 * 100).collect();
-            let rq: std::vec::Vec<Requant> = (0..oc).map(|_| Requant::from_real(rng.uniform(1e-3, 1e-2)).unwrap()).collect();
+            let rq: std::vec::Vec<Requant> =
+                (0..oc).map(|_| Requant::from_real(rng.uniform(1e-3, 1e-2)).unwrap()).collect();
             let mut want = std::vec![0i8; hwc[0] * hwc[1] * oc];
             p.run(&x, &w, &bias, &rq, &mut want).unwrap();
-            let pw = Pointwise { pixels: hwc[0] * hwc[1], in_c: ic, out_c: oc, input_zp: -17, output_zp: 4, act_min: -90, act_max: 127 };
+            let pw = Pointwise {
+                pixels: hwc[0] * hwc[1],
+                in_c: ic,
+                out_c: oc,
+                input_zp: -17,
+                output_zp: 4,
+                act_min: -90,
+                act_max: 127,
+            };
             let mut got = std::vec![0i8; want.len()];
             pw.run(&x, &w_io, &bias, &rq, &mut got).unwrap();
             assert_eq!(got, want);

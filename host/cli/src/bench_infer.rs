@@ -57,8 +57,9 @@ fn synthetic_steps(hwc: [usize; 3], obs_dim: usize, n: usize, seed: u64) -> Vec<
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n)
         .map(|_| {
-            let counts =
-                (0..hwc.iter().product()).map(|_| if rng.random_bool(0.1) { rng.random_range(1..5) } else { 0 }).collect();
+            let counts = (0..hwc.iter().product())
+                .map(|_| if rng.random_bool(0.1) { rng.random_range(1..5) } else { 0 })
+                .collect();
             let obs = (0..obs_dim).map(|_| rng.random_range(-2.0..2.0)).collect();
             (counts, obs)
         })

@@ -22,7 +22,7 @@ use evpilot_learn::student_model::Student;
 use evpilot_sim::EnvModel;
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::{PipelineConfig, progress_bar, write_atomic};
+use crate::pipeline::{PipelineConfig, Stage, StageDeps, progress_bar, write_atomic};
 
 /// Arguments of `evpilot export`.
 #[derive(Debug, clap::Args)]
@@ -36,7 +36,8 @@ pub struct ExportArgs {
     /// Student checkpoint; default: the run's approximate-IL student (`online/`), else the offline one.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Blob to write; default `runs/<name>/export/model.evb` (an `export.json` report goes beside it).
+    /// Blob to write; default `runs/<name>/export-cli/model.evb` (an `export.json` report goes beside
+    /// it; the main job's own export is `runs/<name>/export/`).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Also write the float network as ONNX (for onnxruntime / TensorRT; interface in docs/formats.md).
@@ -289,9 +290,10 @@ pub fn run(args: &ExportArgs) -> Result<()> {
         Some(p) => p.clone(),
         None => default_checkpoint(&run_dir)?,
     };
-    let out = args.out.clone().unwrap_or_else(|| run_dir.join("export").join("model.evb"));
+    let out = args.out.clone().unwrap_or_else(|| run_dir.join("export-cli").join("model.evb"));
     let shards = (args.calibration_shards, args.check_shards);
     let report = export(&cfg, &run_dir, &checkpoint, &out, shards, args.sensitivity, args.onnx.as_deref())?;
+    write_atomic(&out.with_file_name("export.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     print!("{}", report_text(&report, &out));
     if let Some(path) = &args.onnx {
         println!("wrote {} (float ONNX, opset {})", path.display(), evpilot_export::onnx::OPSET);
@@ -364,8 +366,25 @@ pub fn export(
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     write_atomic(out, &blob_bytes)?;
-    let json = serde_json::to_string_pretty(&report)?;
-    write_atomic(&out.with_file_name("export.json"), json.as_bytes())?;
+    Ok(report)
+}
+
+/// Shards of the run's dataset the main job's export calibrates on and checks on.
+const STAGE_SHARDS: (usize, usize) = (2, 2);
+
+/// The main job's export stage: the approximate-IL student to `runs/<name>/export/model.evb` and
+/// `model.onnx`, with its report as the stage summary; skipped when done for the same config.
+pub fn export_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool) -> Result<ExportReport> {
+    let hash = cfg.stage_hash(StageDeps::EXPORT)?;
+    let stage = Stage::new(run_dir, "export", &hash);
+    if !force && let Some(summary) = stage.finished_summary()? {
+        tracing::info!("stage export: output exists for config {hash}, skipped");
+        return Ok(summary);
+    }
+    let checkpoint = default_checkpoint(run_dir)?;
+    let (blob, onnx) = (stage.dir.join("model.evb"), stage.dir.join("model.onnx"));
+    let report = export(cfg, run_dir, &checkpoint, &blob, STAGE_SHARDS, false, Some(&onnx))?;
+    stage.finish(&report)?;
     Ok(report)
 }
 

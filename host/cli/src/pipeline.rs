@@ -126,6 +126,8 @@ impl StageDeps {
     pub const ONLINE: Self = Self { inherits: Some(&Self::OFFLINE), sections: &["online"] };
     /// The DAgger baselines: the online stage's inputs (its budget) and the dagger section.
     pub const DAGGER: Self = Self { inherits: Some(&Self::ONLINE), sections: &["dagger"] };
+    /// The fixed-point export of the approximate-IL student: the online stage's inputs.
+    pub const EXPORT: Self = Self { inherits: Some(&Self::ONLINE), sections: &[] };
 
     /// Every dotted section path, own and inherited.
     pub fn paths(&self) -> Vec<&'static str> {

@@ -8,8 +8,10 @@
 //! `evpilot-hil`; then `dataset`, the offline event dataset rendered with the teacher, and `offline`,
 //! offline training of the students (with the `real` stand-in or M3ED) and the BC event student
 //! flying the test forests with online rendering; and `online`, the approximate-IL fine-tuning in the
-//! state-only simulator (no rendering), its student flown with online rendering. The later stages
-//! (baselines, export, sil with the blob) are added by their issues.
+//! state-only simulator (no rendering), its student flown with online rendering; `bc-dagger` and
+//! `dagger`, the baselines with online rendering; and `export`, the approx-IL student quantised into
+//! the fixed-point blob (and float ONNX), checked against the float network on held-out episodes.
+//! Still to come: the blob flown in the software-in-the-loop harness.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -25,6 +27,7 @@ use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
 use evpilot_sim::{EnvModel, Policy, Scenario};
 
 use crate::dagger_cmd::DaggerStart;
+use crate::export_cmd::ExportReport;
 use crate::offline_cmd::OfflineSummary;
 use crate::online_cmd::{OnlineSummary, OnlineTraining};
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
@@ -83,10 +86,11 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
         });
         baselines.push((from, s));
     }
+    let export = crate::export_cmd::export_stage(&cfg, &run_dir, force)?;
     let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
         .ok()
         .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
-    let stages = Stages { offline: &offline, online: &online, baselines: &baselines };
+    let stages = Stages { offline: &offline, online: &online, baselines: &baselines, export: &export };
     let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &stages);
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
@@ -289,6 +293,26 @@ fn report(
             s.train_wall_s / base
         );
     }
+    let e = stages.export;
+    let err = |a: &crate::export_cmd::ActionError| format!("{:.4} / {:.4}", a.mean_abs, a.max_abs);
+    let _ = writeln!(
+        r,
+        "\n## Fixed-point export (the approx-IL student, `export/model.evb`, float ONNX `export/model.onnx`)\n\n\
+         | Blob [bytes] | Arena [bytes] | MACs per step | Ops | Mean / max \\|Δa\\| blob vs float | Mean / max \\|Δa\\| float graph vs trainer | Action MSE to teacher, float / blob |\n\
+         |---|---|---|---|---|---|---|\n\
+         | {} | {} | {} | {} | {} | {} | {:.4} / {:.4} |\n\n\
+         Calibrated on {} training steps; checked on {} held-out steps, each episode from its start.",
+        e.blob_bytes,
+        e.arena_bytes,
+        e.macs_per_step,
+        e.ops,
+        err(&e.fixed_vs_float),
+        err(&e.graph_vs_trainer),
+        e.float_teacher_mse,
+        e.fixed_teacher_mse,
+        e.calibration_steps,
+        e.check_steps
+    );
     r
 }
 
@@ -297,4 +321,5 @@ struct Stages<'a> {
     offline: &'a OfflineSummary,
     online: &'a OnlineSummary,
     baselines: &'a [(DaggerStart, OnlineTraining)],
+    export: &'a ExportReport,
 }

@@ -232,6 +232,10 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
         assert!(d.join("runs/tiny/offline").join(f).exists(), "offline/{f}");
     }
     assert!(d.join("runs/tiny/real/manifest.json").exists(), "the stand-in real-world set");
+    assert!(report.contains("## Fixed-point export"), "{report}");
+    for f in ["model.evb", "model.onnx", "summary.json"] {
+        assert!(d.join("runs/tiny/export").join(f).exists(), "export/{f}");
+    }
     for f in ["log.csv", "curve.svg", "teacher.safetensors", "last.safetensors", "eval/eval.json", "eval/run19.svg"] {
         assert!(d.join("runs/tiny/teacher").join(f).exists(), "teacher/{f}");
     }
@@ -242,7 +246,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 8);
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 9);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
     // The event student flies given forests with `evpilot eval`, rendering events online.
     let student = d.join("runs/tiny/offline/student.safetensors");
