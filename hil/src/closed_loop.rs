@@ -1,13 +1,21 @@
-//! The in-process closed loop: simulator → policy (here the scripted controller) → CTBR →
-//! Betaflight RC channels → `MSP_SET_RAW_RC` bytes → faulty link → simulated flight controller →
-//! the simulator's motors, one control period at a time.
+//! The in-process closed loop: simulator → policy → CTBR → Betaflight RC channels → `MSP_SET_RAW_RC`
+//! bytes → faulty link → simulated flight controller → the simulator's motors, one control period at a
+//! time. The policy is a state policy ([`fly_msp`], e.g. the scripted controller) or an event policy
+//! ([`fly_msp_events`]: the event camera renders every step just flown, as on the aircraft, and the
+//! policy sees that step's event stack — the fixed-point blob of [`crate::blob_pilot`], or a float
+//! student).
+
+use std::time::Instant;
 
 use evpilot_core::CtbrCommand;
 use evpilot_core::msp::{self, Version};
 use evpilot_core::rc::{ActualRates, RcMapper, ThrottleMap};
+use evpilot_sim::dynamics::QuadState;
+use evpilot_sim::events::camera_rig::EventCamera;
 use evpilot_sim::trajectory::Sample;
 use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario, SimError};
 
+use crate::HilError;
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::link::{Link, LinkFaults};
 
@@ -50,6 +58,70 @@ pub struct ClosedLoopRun {
     pub frames_ok: u32,
     /// Frames dropped by the flight controller's decoder.
     pub frames_bad: u32,
+    /// Wall time of each policy step, s (the event policy's inference; empty for state policies).
+    pub policy_step_s: Vec<f64>,
+}
+
+/// The companion-to-FC side of one flight: action → CTBR → RC µs → MSP frame → link → simulated FC.
+struct MspChain {
+    fc: SimulatedFc,
+    link: Link,
+    mapper: RcMapper,
+    frame: [u8; 64],
+    arrived: Vec<u8>,
+    dt_ms: u32,
+    fc_modes: Vec<FcMode>,
+}
+
+impl MspChain {
+    fn new(model: &EnvModel, faults: LinkFaults, seed: u64) -> Self {
+        let (fc_cfg, mapper) = default_fc(model);
+        Self {
+            fc: SimulatedFc::new(fc_cfg),
+            link: Link::new(faults, seed),
+            mapper,
+            frame: [0u8; 64],
+            arrived: Vec::new(),
+            dt_ms: (model.quad.control_dt_s * 1000.0).round() as u32,
+            fc_modes: Vec::new(),
+        }
+    }
+
+    /// Sends `action` at control step `k` and returns the normalised action the FC's output amounts to.
+    fn apply(
+        &mut self,
+        model: &EnvModel,
+        k: u32,
+        action: [f32; 4],
+        quad: &QuadState<f64>,
+    ) -> Result<[f32; 4], SimError> {
+        let now_ms = k * self.dt_ms;
+        let scaling = &model.quad.scaling;
+        let cmd = scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
+        let n = msp::encode_set_raw_rc(Version::V1, &self.mapper.of_command(&cmd), &mut self.frame).unwrap_or(0);
+        self.arrived.clear();
+        self.link.transmit(&self.frame[..n], now_ms, &mut self.arrived);
+        self.fc.receive(&self.arrived, now_ms);
+        let out = self.fc.update(now_ms, quad);
+        self.fc_modes.push(self.fc.mode());
+        let applied = CtbrCommand {
+            thrust_mps2: out.thrust_mps2 as f32,
+            rate_rad_s: [out.rate_body_rad_s.x as f32, out.rate_body_rad_s.y as f32, out.rate_body_rad_s.z as f32],
+        };
+        scaling.action(&applied).map_err(|source| SimError::NonFiniteAction { env: 0, source })
+    }
+
+    fn finish(self, samples: Vec<Sample>, stats: EpisodeStats, policy_step_s: Vec<f64>) -> ClosedLoopRun {
+        let rx = self.fc.rx_stats();
+        ClosedLoopRun {
+            samples,
+            stats,
+            fc_modes: self.fc_modes,
+            frames_ok: rx.frames,
+            frames_bad: rx.bad_checksums,
+            policy_step_s,
+        }
+    }
 }
 
 /// Flies `scenario` with `policy` through MSP, the link and the simulated FC.
@@ -60,43 +132,65 @@ pub fn fly_msp(
     seed: u64,
     policy: &mut dyn Policy,
 ) -> Result<ClosedLoopRun, SimError> {
-    let (fc_cfg, mapper) = default_fc(model);
-    let mut fc = SimulatedFc::new(fc_cfg);
-    let mut link = Link::new(faults, seed);
+    let mut chain = MspChain::new(model, faults, seed);
     let mut env = Env::new(model.clone(), scenario);
     policy.reset();
-    let dt_ms = (model.quad.control_dt_s * 1000.0).round() as u32;
-    let (mut samples, mut fc_modes) = (Vec::new(), Vec::new());
-    let (mut frame, mut arrived) = ([0u8; 64], Vec::new());
+    let mut samples = Vec::new();
     for k in 0u32.. {
-        let now_ms = k * dt_ms;
         let action = policy.act(&env);
-        let cmd = model.quad.scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
-        let n = msp::encode_set_raw_rc(Version::V1, &mapper.of_command(&cmd), &mut frame).unwrap_or(0);
-        arrived.clear();
-        link.transmit(&frame[..n], now_ms, &mut arrived);
-        fc.receive(&arrived, now_ms);
-        let out = fc.update(now_ms, env.quad());
-        let applied = CtbrCommand {
-            thrust_mps2: out.thrust_mps2 as f32,
-            rate_rad_s: [out.rate_body_rad_s.x as f32, out.rate_body_rad_s.y as f32, out.rate_body_rad_s.z as f32],
-        };
-        let a = model.quad.scaling.action(&applied).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
+        let a = chain.apply(model, k, action, env.quad())?;
         let step = env.step(a)?;
         samples.push(Sample::of(env.time_s(), env.quad(), a, step.reward));
-        fc_modes.push(fc.mode());
         if step.done.is_some() {
             break;
         }
     }
-    let rx = fc.rx_stats();
-    Ok(ClosedLoopRun {
-        samples,
-        stats: env.state().stats,
-        fc_modes,
-        frames_ok: rx.frames,
-        frames_bad: rx.bad_checksums,
-    })
+    Ok(chain.finish(samples, env.state().stats, Vec::new()))
+}
+
+/// A policy that flies on events: each control step it sees the event stack of the step just flown
+/// (zeros at the first) and the teacher-layout observation, from which it takes what it is deployed
+/// with (command, previous action, state).
+pub trait EventPolicy {
+    /// Clears recurrent state; called before every flight.
+    fn reset(&mut self);
+    /// The normalised action for event counts `counts` (HWC) and observation `obs`.
+    fn act(&mut self, counts: &[u16], obs: &[f32]) -> Result<[f32; 4], HilError>;
+}
+
+/// Flies `scenario` with the event policy `policy` through MSP, the link and the simulated FC; the
+/// event camera (seeded by `camera_seed`) renders every step. Records the wall time of each policy
+/// step.
+pub fn fly_msp_events(
+    model: &EnvModel,
+    scenario: Scenario,
+    faults: LinkFaults,
+    seed: u64,
+    camera_seed: u64,
+    policy: &mut dyn EventPolicy,
+) -> Result<ClosedLoopRun, HilError> {
+    let mut chain = MspChain::new(model, faults, seed);
+    let mut env = Env::new(model.clone(), scenario);
+    let forest = &env.state().scenario.forest;
+    let mut cam = EventCamera::new(&model.cfg.camera, model.quad.control_dt_s, forest, env.quad(), camera_seed)?;
+    let mut counts = vec![0u16; cam.spec().len()];
+    policy.reset();
+    let (mut samples, mut substeps, mut policy_step_s) = (Vec::new(), Vec::new(), Vec::new());
+    for k in 0u32.. {
+        let t0 = Instant::now();
+        let action = policy.act(&counts, env.observation())?;
+        policy_step_s.push(t0.elapsed().as_secs_f64());
+        let a = chain.apply(model, k, action, env.quad())?;
+        let before = *env.quad();
+        substeps.clear();
+        let step = env.step_recording(a, &mut substeps)?;
+        samples.push(Sample::of(env.time_s(), env.quad(), a, step.reward));
+        if step.done.is_some() {
+            break;
+        }
+        cam.step(&before, &substeps, &mut counts)?;
+    }
+    Ok(chain.finish(samples, env.state().stats, policy_step_s))
 }
 
 #[cfg(test)]

@@ -3,6 +3,23 @@
 //! the drone. It owns the simulated flight controller, the (faulty) links and the closed-loop runner;
 //! it never bypasses the byte-level protocol between the companion side and the flight controller.
 
+pub mod blob_pilot;
 pub mod closed_loop;
 pub mod fc;
 pub mod link;
+
+use thiserror::Error;
+
+/// A closed-loop flight that cannot go on.
+#[derive(Debug, Error)]
+pub enum HilError {
+    /// The simulator refused a step.
+    #[error(transparent)]
+    Sim(#[from] evpilot_sim::SimError),
+    /// The event camera failed.
+    #[error(transparent)]
+    Events(#[from] evpilot_sim::events::EventError),
+    /// The policy could not produce an action.
+    #[error("policy: {0}")]
+    Policy(String),
+}

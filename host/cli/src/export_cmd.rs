@@ -272,7 +272,7 @@ fn check(
 }
 
 /// The default checkpoint of a run: the approximate-IL student, else the offline one.
-fn default_checkpoint(run_dir: &Path) -> Result<PathBuf> {
+pub fn default_checkpoint(run_dir: &Path) -> Result<PathBuf> {
     ["online", "offline"]
         .iter()
         .map(|stage| run_dir.join(stage).join("student.safetensors"))
@@ -315,6 +315,9 @@ pub fn export(
 ) -> Result<ExportReport> {
     if calibration_shards == 0 || check_shards == 0 {
         bail!("--calibration-shards and --check-shards must be ≥ 1");
+    }
+    for dir in [Some(out), onnx].into_iter().flatten().filter_map(Path::parent).filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let bytes = std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
     let mut pilot = EventPilot::load(checkpoint)?;
@@ -362,9 +365,6 @@ pub fn export(
         fixed_teacher_mse: ActionError::of(&fixed, &teacher).mse,
         sensitivity,
     };
-    if let Some(dir) = out.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
     write_atomic(out, &blob_bytes)?;
     Ok(report)
 }

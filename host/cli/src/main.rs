@@ -16,6 +16,7 @@ mod online_cmd;
 mod pipeline;
 mod render_cmd;
 mod run;
+mod sil_cmd;
 mod sim;
 mod teacher_cmd;
 
@@ -68,6 +69,9 @@ enum Command {
     /// Quantise a student checkpoint into the fixed-point weight blob of the flight computer,
     /// calibrated and checked on the run's dataset.
     Export(export_cmd::ExportArgs),
+    /// Fly the exported blob in the software-in-the-loop harness (events rendered online, MSP to the
+    /// simulated flight controller) on the 20 test forests, beside the float student it came from.
+    Sil(sil_cmd::SilArgs),
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
@@ -125,6 +129,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Dagger(args) => dagger_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
         Command::Export(args) => export_cmd::run(&args),
+        Command::Sil(args) => sil_cmd::run(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),
         Command::Bench { what: BenchCommand::Sim(args) } => bench::sim(&args),

@@ -10,8 +10,9 @@
 //! flying the test forests with online rendering; and `online`, the approximate-IL fine-tuning in the
 //! state-only simulator (no rendering), its student flown with online rendering; `bc-dagger` and
 //! `dagger`, the baselines with online rendering; and `export`, the approx-IL student quantised into
-//! the fixed-point blob (and float ONNX), checked against the float network on held-out episodes.
-//! Still to come: the blob flown in the software-in-the-loop harness.
+//! the fixed-point blob (and float ONNX), checked against the float network on held-out episodes; and
+//! `sil`, that blob flown on the test forests in the in-process software-in-the-loop harness (events
+//! rendered online, MSP bytes to the simulated flight controller), beside its float student.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -31,6 +32,7 @@ use crate::export_cmd::ExportReport;
 use crate::offline_cmd::OfflineSummary;
 use crate::online_cmd::{OnlineSummary, OnlineTraining};
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
+use crate::sil_cmd::SilSummary;
 use crate::teacher_cmd::teacher_stage;
 
 /// One evaluated method of the report.
@@ -87,10 +89,18 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
         baselines.push((from, s));
     }
     let export = crate::export_cmd::export_stage(&cfg, &run_dir, force)?;
+    let sil = crate::sil_cmd::sil_stage(&cfg, &run_dir, force)?;
+    methods.push(Method { stage: "sil-blob", plots: "sil/fixed", report: sil.fixed.clone(), wall_s: sil.fixed_wall_s });
+    methods.push(Method {
+        stage: "sil-float",
+        plots: "sil/float",
+        report: sil.float.clone(),
+        wall_s: sil.float_wall_s,
+    });
     let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
         .ok()
         .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
-    let stages = Stages { offline: &offline, online: &online, baselines: &baselines, export: &export };
+    let stages = Stages { offline: &offline, online: &online, baselines: &baselines, export: &export, sil: &sil };
     let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &stages);
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
@@ -218,7 +228,7 @@ fn report(
         let _ = writeln!(r, "| teacher (PPO training, from `teacher/log.csv`; curve: `teacher/curve.svg`) | {t:.1} |");
     }
     for m in methods.iter().filter(|m| m.stage != "teacher") {
-        let rendering = if matches!(m.stage, "offline" | "online" | "dagger" | "bc-dagger") {
+        let rendering = if matches!(m.stage, "offline" | "online" | "dagger" | "bc-dagger" | "sil-blob" | "sil-float") {
             ", events rendered online"
         } else {
             ""
@@ -313,6 +323,13 @@ fn report(
         e.calibration_steps,
         e.check_steps
     );
+    let l = &stages.sil.latency;
+    let _ = writeln!(
+        r,
+        "\nIn the loop (`sil/`, events rendered online, MSP to the simulated FC): the blob's policy step took a \
+         median {:.3} ms, p99 {:.3} ms over {} steps (two flights at a time on the machine).",
+        l.median_ms, l.p99_ms, l.steps
+    );
     r
 }
 
@@ -322,4 +339,5 @@ struct Stages<'a> {
     online: &'a OnlineSummary,
     baselines: &'a [(DaggerStart, OnlineTraining)],
     export: &'a ExportReport,
+    sil: &'a SilSummary,
 }

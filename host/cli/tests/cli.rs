@@ -221,7 +221,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("| PPO state teacher |"), "{report}");
     assert!(report.contains("| scripted hover-and-go (reference"), "{report}");
     assert!(report.contains("via MSP + simulated FC"), "{report}");
-    assert_eq!(report.matches("| 19 | 0.05 |").count(), 7, "per-forest rows for the seven evaluations");
+    assert_eq!(report.matches("| 19 | 0.05 |").count(), 9, "per-forest rows for the nine evaluations");
     assert!(report.contains("| BC+DAgger (online rendering) |") && report.contains("| DAgger (online rendering) |"));
     assert!(report.contains("## Policy stage"), "{report}");
     assert!(report.contains("| Approx IL (offline + online through F̂_S, no rendering) |"), "{report}");
@@ -236,6 +236,9 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     for f in ["model.evb", "model.onnx", "summary.json"] {
         assert!(d.join("runs/tiny/export").join(f).exists(), "export/{f}");
     }
+    assert!(report.contains("| Approx IL student, int8 blob via MSP + simulated FC |"), "{report}");
+    assert!(report.contains("| Approx IL student, float via MSP + simulated FC |"), "{report}");
+    assert!(d.join("runs/tiny/sil/fixed/eval.json").exists() && d.join("runs/tiny/sil/float/run19.svg").exists());
     for f in ["log.csv", "curve.svg", "teacher.safetensors", "last.safetensors", "eval/eval.json", "eval/run19.svg"] {
         assert!(d.join("runs/tiny/teacher").join(f).exists(), "teacher/{f}");
     }
@@ -246,7 +249,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 9);
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 10);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
     // The event student flies given forests with `evpilot eval`, rendering events online.
     let student = d.join("runs/tiny/offline/student.safetensors");
