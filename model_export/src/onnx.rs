@@ -5,7 +5,9 @@
 //! per recurrent state (`[1, C, H, W]`, zeros at the start of a sequence); outputs `output` (`[1, 4]`
 //! for a student) and `state{k}_out`, to feed back as `state{k}_in` at the next step. Inside, the
 //! input normalisations, then NCHW convolutions (`Conv` + `Relu`), `Gemm`, `GlobalAveragePool` +
-//! `Flatten`, SiLU as `x · Sigmoid(x)`, `1 − x` as `Sub`, channel `Concat`.
+//! `Flatten`, SiLU as `x · Sigmoid(x)`, `1 − x` as `Sub`, channel `Concat`. With
+//! [`Precision::F16`] the convolution and `Gemm` weights and biases are stored as IEEE half floats
+//! (half the file; what TensorRT's FP16 mode runs) and `Cast` to float inside the graph.
 
 use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::tensor_shape_proto::{Dimension, dimension};
@@ -22,6 +24,16 @@ use crate::quantize::Activation;
 
 /// ONNX opset the model declares.
 pub const OPSET: i64 = 17;
+
+/// How the layer weights are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// 32-bit floats.
+    #[default]
+    F32,
+    /// 16-bit floats, cast to 32-bit inside the graph.
+    F16,
+}
 
 /// A graph that cannot be written as ONNX.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
@@ -74,6 +86,7 @@ fn value_info(name: &str, dims: &[usize]) -> ValueInfoProto {
 struct Writer {
     g: GraphProto,
     fresh: usize,
+    precision: Precision,
 }
 
 impl Writer {
@@ -91,6 +104,21 @@ impl Writer {
         t.float_data = data;
         self.g.initializer.push(t);
         name
+    }
+
+    /// A layer's weights or bias at the writer's precision, as a float value of the graph.
+    fn parameter(&mut self, stem: &str, dims: &[usize], data: Vec<f32>) -> String {
+        if self.precision == Precision::F32 {
+            return self.constant_f32(stem, dims, data);
+        }
+        let name = self.name(stem);
+        let mut t = TensorProto::new();
+        t.name = Some(name.clone());
+        t.data_type = Some(DataType::FLOAT16 as i32);
+        t.dims = dims.iter().map(|&d| d as i64).collect();
+        t.raw_data = Some(data.iter().flat_map(|&v| half::f16::from_f32(v).to_le_bytes()).collect());
+        self.g.initializer.push(t);
+        self.apply("Cast", &[&name], vec![attr_int("to", DataType::FLOAT as i64)])
     }
 
     fn constant_i64(&mut self, stem: &str, data: Vec<i64>) -> String {
@@ -148,9 +176,9 @@ fn oihw(w: &[f32], [o, kh, kw, i]: [usize; 4]) -> Vec<f32> {
     out
 }
 
-/// Writes `graph` as an ONNX model named `name` (see the module docs).
-pub fn to_onnx(graph: &Graph, name: &str) -> Result<Vec<u8>, OnnxError> {
-    let mut w = Writer { g: GraphProto::new(), fresh: 0 };
+/// Writes `graph` as an ONNX model named `name` with weights at `precision` (see the module docs).
+pub fn to_onnx(graph: &Graph, name: &str, precision: Precision) -> Result<Vec<u8>, OnnxError> {
+    let mut w = Writer { g: GraphProto::new(), fresh: 0, precision };
     w.g.name = Some(name.into());
     let mut value: Vec<String> = Vec::with_capacity(graph.nodes.len());
     let mut states = Vec::new();
@@ -198,12 +226,9 @@ pub fn to_onnx(graph: &Graph, name: &str) -> Result<Vec<u8>, OnnxError> {
             }
             Op::Conv { x, w: weights, b, kernel, stride, pad, groups, relu } => {
                 let ic = graph.nodes[*x].hwc[2] / groups;
-                let wt = w.constant_f32(
-                    "weight",
-                    &[c, ic, kernel[0], kernel[1]],
-                    oihw(weights, [c, kernel[0], kernel[1], ic]),
-                );
-                let bias = w.constant_f32("bias", &[c], b.clone());
+                let wt =
+                    w.parameter("weight", &[c, ic, kernel[0], kernel[1]], oihw(weights, [c, kernel[0], kernel[1], ic]));
+                let bias = w.parameter("bias", &[c], b.clone());
                 let attrs = vec![
                     attr_ints("kernel_shape", &[kernel[0] as i64, kernel[1] as i64]),
                     attr_ints("strides", &[stride[0] as i64, stride[1] as i64]),
@@ -223,8 +248,8 @@ pub fn to_onnx(graph: &Graph, name: &str) -> Result<Vec<u8>, OnnxError> {
                 } else {
                     w.apply("Flatten", &[&value[*x]], vec![attr_int("axis", 1)])
                 };
-                let wt = w.constant_f32("weight", &[b.len(), n_in], weights.clone());
-                let bias = w.constant_f32("bias", &[b.len()], b.clone());
+                let wt = w.parameter("weight", &[b.len(), n_in], weights.clone());
+                let bias = w.parameter("bias", &[b.len()], b.clone());
                 let target = if *relu { w.name("gemm") } else { out.clone() };
                 w.node("Gemm", &[&input, &wt, &bias], &target, vec![attr_int("transB", 1)]);
                 if *relu {

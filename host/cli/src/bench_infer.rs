@@ -144,7 +144,7 @@ pub fn infer(args: &BenchInferArgs) -> Result<()> {
         let fixed = stats(ms.split_off(args.steps / 10));
 
         let onnx_path = scratch.join(format!("{}.onnx", cfg.name));
-        std::fs::write(&onnx_path, evpilot_export::onnx::to_onnx(&graph, &cfg.name)?)?;
+        std::fs::write(&onnx_path, evpilot_export::onnx::to_onnx(&graph, &cfg.name, Default::default())?)?;
         let ort = Command::new("taskset")
             .args(["-c", "0", "python3", "-c", ORT_BENCH, &onnx_path.display().to_string(), &args.steps.to_string()])
             .output()

@@ -12,6 +12,7 @@ use evpilot_core::blob::Blob;
 use evpilot_core::policy::Policy;
 use evpilot_export::graph::{Graph, Ranges};
 use evpilot_export::lower::node_quants;
+use evpilot_export::onnx::Precision;
 use evpilot_export::quantize::ActQuant;
 use evpilot_export::student::{BlockArch, StudentArch, Weights, fnv1a64, student_graph};
 use evpilot_learn::dataset::Dataset;
@@ -43,6 +44,9 @@ pub struct ExportArgs {
     /// Also write the float network as ONNX (for onnxruntime / TensorRT; interface in docs/formats.md).
     #[arg(long)]
     pub onnx: Option<PathBuf>,
+    /// Store the ONNX model's layer weights as 16-bit floats (cast to 32-bit inside the graph).
+    #[arg(long, requires = "onnx")]
+    pub onnx_f16: bool,
     /// Training shards whose episodes calibrate the activation ranges.
     #[arg(long, default_value_t = 2)]
     pub calibration_shards: usize,
@@ -292,18 +296,21 @@ pub fn run(args: &ExportArgs) -> Result<()> {
     };
     let out = args.out.clone().unwrap_or_else(|| run_dir.join("export-cli").join("model.evb"));
     let shards = (args.calibration_shards, args.check_shards);
-    let report = export(&cfg, &run_dir, &checkpoint, &out, shards, args.sensitivity, args.onnx.as_deref())?;
+    let precision = if args.onnx_f16 { Precision::F16 } else { Precision::F32 };
+    let onnx = args.onnx.as_deref().map(|p| (p, precision));
+    let report = export(&cfg, &run_dir, &checkpoint, &out, shards, args.sensitivity, onnx)?;
     write_atomic(&out.with_file_name("export.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     print!("{}", report_text(&report, &out));
     if let Some(path) = &args.onnx {
-        println!("wrote {} (float ONNX, opset {})", path.display(), evpilot_export::onnx::OPSET);
+        println!("wrote {} (float ONNX, {precision:?} weights, opset {})", path.display(), evpilot_export::onnx::OPSET);
     }
     Ok(())
 }
 
 /// Exports `checkpoint` to the blob `out` (and `export.json` beside it), calibrating on `shards.0`
 /// training shards and checking on `shards.1` held-out shards of the run's dataset (and measuring the
-/// per-kind sensitivity if asked); also the float ONNX model to `onnx` if given.
+/// per-kind sensitivity if asked); also the float ONNX model to `onnx` (path, weight precision) if
+/// given.
 pub fn export(
     cfg: &PipelineConfig,
     run_dir: &Path,
@@ -311,12 +318,17 @@ pub fn export(
     out: &Path,
     (calibration_shards, check_shards): (usize, usize),
     with_sensitivity: bool,
-    onnx: Option<&Path>,
+    onnx: Option<(&Path, Precision)>,
 ) -> Result<ExportReport> {
     if calibration_shards == 0 || check_shards == 0 {
         bail!("--calibration-shards and --check-shards must be ≥ 1");
     }
-    for dir in [Some(out), onnx].into_iter().flatten().filter_map(Path::parent).filter(|d| !d.as_os_str().is_empty()) {
+    for dir in [Some(out), onnx.map(|(p, _)| p)]
+        .into_iter()
+        .flatten()
+        .filter_map(Path::parent)
+        .filter(|d| !d.as_os_str().is_empty())
+    {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let bytes = std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
@@ -325,9 +337,9 @@ pub fn export(
     let weights = Weights::from_safetensors(&bytes).with_context(|| checkpoint.display().to_string())?;
     let graph = student_graph(&weights, &student_arch(student))
         .with_context(|| format!("building the export graph of {}", checkpoint.display()))?;
-    if let Some(path) = onnx {
+    if let Some((path, precision)) = onnx {
         let name = checkpoint.file_stem().map_or("student".into(), |s| s.to_string_lossy().into_owned());
-        write_atomic(path, &evpilot_export::onnx::to_onnx(&graph, &name)?)?;
+        write_atomic(path, &evpilot_export::onnx::to_onnx(&graph, &name, precision)?)?;
     }
 
     let ds = Dataset::open(&run_dir.join("dataset")).context("the run's dataset calibrates the export")?;
@@ -383,7 +395,7 @@ pub fn export_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool) -> Result
     }
     let checkpoint = default_checkpoint(run_dir)?;
     let (blob, onnx) = (stage.dir.join("model.evb"), stage.dir.join("model.onnx"));
-    let report = export(cfg, run_dir, &checkpoint, &blob, STAGE_SHARDS, false, Some(&onnx))?;
+    let report = export(cfg, run_dir, &checkpoint, &blob, STAGE_SHARDS, false, Some((&onnx, Precision::F32)))?;
     stage.finish(&report)?;
     Ok(report)
 }
@@ -514,10 +526,13 @@ mod tests {
         }
         assert!(float.iter().flatten().any(|a| a.abs() > 0.1), "a degenerate student hides errors");
 
-        // The ONNX export under onnxruntime (the real peer), its states fed back step by step.
-        let onnx = dir.join("student.onnx");
-        std::fs::write(&onnx, evpilot_export::onnx::to_onnx(&graph, "tiny-student").unwrap()).unwrap();
-        let feed: Vec<Vec<serde_json::Value>> = episodes
+        // The ONNX export under onnxruntime (the real peer), its states fed back step by step: f32
+        // weights within float rounding (measured 3.7e-7), f16 weights within their rounding (11
+        // significant bits; measured 9.7e-4).
+        for (precision, tol) in [(Precision::F32, 1e-5), (Precision::F16, 5e-3)] {
+            let onnx = dir.join(format!("student-{precision:?}.onnx"));
+            std::fs::write(&onnx, evpilot_export::onnx::to_onnx(&graph, "tiny-student", precision).unwrap()).unwrap();
+            let feed: Vec<Vec<serde_json::Value>> = episodes
             .iter()
             .map(|ep| {
                 ep.iter()
@@ -525,16 +540,22 @@ mod tests {
                     .collect()
             })
             .collect();
-        let lines = evpilot_tests::python_peer(
-            "onnx_ort.py",
-            &[onnx.display().to_string()],
-            &serde_json::json!({ "episodes": feed }).to_string(),
-        );
-        assert_eq!(lines.len(), float.len());
-        for (line, want) in lines.iter().zip(&float) {
-            let got: Vec<f32> = serde_json::from_str(line).unwrap();
-            for k in 0..4 {
-                assert!((got[k] - want[k]).abs() < 1e-4, "onnxruntime {got:?} vs float graph {want:?}");
+            let lines = evpilot_tests::python_peer(
+                "onnx_ort.py",
+                &[onnx.display().to_string()],
+                &serde_json::json!({ "episodes": feed }).to_string(),
+            );
+            assert_eq!(lines.len(), float.len());
+            let mut worst = 0.0f32;
+            for (line, want) in lines.iter().zip(&float) {
+                let got: Vec<f32> = serde_json::from_str(line).unwrap();
+                for k in 0..4 {
+                    worst = worst.max((got[k] - want[k]).abs());
+                }
+            }
+            assert!(worst < tol, "{precision:?}: onnxruntime vs float graph {worst}");
+            if precision == Precision::F16 {
+                assert!(worst > 0.0, "f16 weights change something");
             }
         }
 
