@@ -158,17 +158,27 @@ pub struct InputNorm<'a> {
 }
 
 impl InputNorm<'_> {
+    /// `(offset, gain, clip)` of element `i`.
+    fn triple(&self, i: usize) -> (f32, f32, f32) {
+        let n = self.triples.len() / 12;
+        let at = 12 * if n <= 1 { 0 } else { i % n };
+        let f = |k: usize| u32_at(self.triples, at + 4 * k).map_or(0.0, f32::from_bits);
+        (f(0), f(1), f(2))
+    }
+
     /// The normalised value of `x` at element `i` (the identity when the blob has no normalisation
     /// for this input).
     pub fn apply(&self, i: usize, x: f32) -> f32 {
-        let n = self.triples.len() / 12;
-        if n == 0 {
+        if self.triples.is_empty() {
             return x;
         }
-        let at = 12 * if n == 1 { 0 } else { i % n };
-        let f = |k: usize| u32_at(self.triples, at + 4 * k).map_or(0.0, f32::from_bits);
-        let (offset, gain, clip) = (f(0), f(1), f(2));
+        let (offset, gain, clip) = self.triple(i);
         ((x - offset) * gain).clamp(-clip, clip)
+    }
+
+    /// The one triple every element shares, if the normalisation has exactly one.
+    pub fn shared(&self) -> Option<(f32, f32, f32)> {
+        (self.triples.len() == 12).then(|| self.triple(0))
     }
 }
 

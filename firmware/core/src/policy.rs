@@ -95,8 +95,18 @@ impl<'a> Policy<'a> {
             return Err(PolicyError::Shape);
         }
         let norm = self.blob.input_norm(0);
-        for (i, (q, &c)) in events_q.iter_mut().zip(counts).enumerate() {
-            *q = quantize(&self.events, norm.apply(i, f32::from(c)));
+        match norm.shared() {
+            // The event clip: one triple for the whole stack, read once.
+            Some((offset, gain, clip)) => {
+                for (q, &c) in events_q.iter_mut().zip(counts) {
+                    *q = quantize(&self.events, ((f32::from(c) - offset) * gain).clamp(-clip, clip));
+                }
+            }
+            None => {
+                for (i, (q, &c)) in events_q.iter_mut().zip(counts).enumerate() {
+                    *q = quantize(&self.events, norm.apply(i, f32::from(c)));
+                }
+            }
         }
         let mut vec_q = [0i8; MAX_VECTOR];
         let values = cmd_body_mps.iter().chain(&prev_action).chain(state);
