@@ -10,6 +10,7 @@ mod bench_render;
 mod dagger_cmd;
 mod dataset_cmd;
 mod events_cmd;
+mod experiment_cmd;
 mod export_cmd;
 mod offline_cmd;
 mod online_cmd;
@@ -66,6 +67,9 @@ enum Command {
     /// The DAgger (`--from scratch`) or BC+DAgger (`--from offline`) baseline with online event
     /// rendering, on the `[online]` budget; evaluated with online rendering.
     Dagger(dagger_cmd::DaggerArgs),
+    /// The paper's tables and training-time figure in one run (`experiment paper --preset quick`):
+    /// the main job plus the ablations, into `runs/<name>/experiment/`.
+    Experiment(experiment_cmd::ExperimentArgs),
     /// Quantise a student checkpoint into the fixed-point weight blob of the flight computer,
     /// calibrated and checked on the run's dataset.
     Export(export_cmd::ExportArgs),
@@ -129,6 +133,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Dagger(args) => dagger_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
         Command::Export(args) => export_cmd::run(&args),
+        Command::Experiment(args) => experiment_cmd::run(&args),
         Command::Sil(args) => sil_cmd::run(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),

@@ -251,6 +251,48 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(second.status.success());
     assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 10);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
+    // The paper experiment on top: every table has every row.
+    let exp = || evpilot(&["experiment", "paper", "--config", cfg.to_str().unwrap(), "--runs-dir", "runs"], &d);
+    let o = exp();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let paper = std::fs::read_to_string(d.join("runs/tiny/experiment/report.md")).unwrap();
+    for row in [
+        "| BC | Off. event |",
+        "| DAgger | On. event |",
+        "| BC+DAgger |",
+        "| Approx IL | Off. event + on. state |",
+        "| State teacher |",
+    ] {
+        assert!(paper.contains(row), "Table 1 row {row}: {paper}");
+    }
+    assert!(paper.contains("## Without quadrotor state") && paper.matches("| Approx IL |").count() >= 1, "{paper}");
+    for row in ["| Biases |", "| LastLayer |", "| Decoder |", "| VectorFusion |"] {
+        assert!(paper.contains(row), "Table 2 row {row}: {paper}");
+    }
+    for row in [
+        "| w/o state |",
+        "| w/o velocities |",
+        "| w/o translational velocity |",
+        "| w/o angular velocity |",
+        "| with state (Full) |",
+    ] {
+        assert!(paper.contains(row), "Table 3 row {row}: {paper}");
+    }
+    for row in ["| BC w/o real-world data |", "| BC |", "| Approx IL w/o offline alignment |", "| Approx IL |"] {
+        assert!(paper.contains(row), "Table 4 row {row}: {paper}");
+    }
+    assert!(
+        d.join("runs/tiny/experiment/training-time.svg").exists()
+            && d.join("runs/tiny/experiment/training-time.png").exists()
+    );
+    assert!(d.join("runs/tiny-state-none/offline/student.safetensors").exists());
+    let again = exp();
+    assert!(again.status.success());
+    assert_eq!(
+        std::fs::read_to_string(d.join("runs/tiny/experiment/report.md")).unwrap(),
+        paper,
+        "same numbers on a re-run"
+    );
     // The event student flies given forests with `evpilot eval`, rendering events online.
     let student = d.join("runs/tiny/offline/student.safetensors");
     let o = evpilot(
