@@ -5,7 +5,7 @@
 //! It owns: the action scaling (how a policy's [-1, 1]⁴ output maps to collective thrust and body
 //! rates); the event-stack contract (events → policy input tensor); the int8 requantisation rule, the
 //! kernels, the weight blob with its interpreter over a caller's arena and the policy step; MSP framing with the
-//! thrust/rates → Betaflight RC mapping; MAVLink 2 for PX4/ArduPilot; and the failsafe state machine.
+//! thrust/rates → Betaflight RC mapping; MAVLink 2 for PX4/ArduPilot; the failsafe state machine; and the flight-log record format.
 //! It must never depend on another evpilot crate, use `alloc`, or contain a code path that panics.
 #![no_std]
 #![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
@@ -14,6 +14,7 @@ pub mod action;
 pub mod blob;
 pub mod event_stack;
 pub mod failsafe;
+pub mod flight_log;
 pub mod kernels;
 pub mod mav;
 pub mod msp;

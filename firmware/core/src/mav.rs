@@ -11,13 +11,16 @@
 //! the CRC with the message's CRC_EXTRA and parses the payload; MAVLink 1 frames and garbage are
 //! skipped and counted.
 
+/// The common dialect's messages, as the decoder returns them.
+pub use ::mavlink::dialects::common::MavMessage;
 use ::mavlink::dialects::common::{
-    AttitudeTargetTypemask, HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType,
+    AttitudeTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavModeFlag, MavState, MavType,
     SET_ATTITUDE_TARGET_DATA,
 };
 use ::mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 
 use crate::action::{ActionScaling, CtbrCommand};
+use crate::failsafe::Setpoint;
 
 /// MAVLink 2 start byte.
 const STX_V2: u8 = 0xFD;
@@ -131,6 +134,60 @@ impl MavEndpoint {
             type_mask: AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
         });
         self.write(&msg, out)
+    }
+
+    /// The frame of a failsafe setpoint: the policy's command as [`Self::set_attitude_target`]; a level
+    /// attitude (roll = pitch = 0, yaw `yaw_ned_rad` held) at the setpoint's thrust with the body rates
+    /// ignored (`type_mask` = 7); or `COMMAND_LONG` `MAV_CMD_COMPONENT_ARM_DISARM` (400) with param1 = 0
+    /// to disarm. Returns the frame length.
+    pub fn setpoint(
+        &mut self,
+        time_boot_ms: u32,
+        setpoint: &Setpoint,
+        yaw_ned_rad: f32,
+        scaling: &ActionScaling,
+        out: &mut [u8],
+    ) -> Result<usize, MavError> {
+        match *setpoint {
+            Setpoint::Policy(cmd) => self.set_attitude_target(time_boot_ms, &cmd, scaling, out),
+            Setpoint::Level { thrust_mps2 } => {
+                let max = scaling.thrust_mean_mps2 + scaling.thrust_half_range_mps2;
+                if !(thrust_mps2.is_finite() && yaw_ned_rad.is_finite() && max > 0.0 && max.is_finite()) {
+                    return Err(MavError::NonFinite);
+                }
+                let half = 0.5 * yaw_ned_rad;
+                let msg = MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
+                    time_boot_ms,
+                    q: [libm::cosf(half), 0.0, 0.0, libm::sinf(half)],
+                    body_roll_rate: 0.0,
+                    body_pitch_rate: 0.0,
+                    body_yaw_rate: 0.0,
+                    thrust: (thrust_mps2 / max).clamp(0.0, 1.0),
+                    target_system: self.target_system,
+                    target_component: self.target_component,
+                    type_mask: AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                        | AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                        | AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE,
+                });
+                self.write(&msg, out)
+            }
+            Setpoint::Disarm => {
+                let msg = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                    param1: 0.0,
+                    param2: 0.0,
+                    param3: 0.0,
+                    param4: 0.0,
+                    param5: 0.0,
+                    param6: 0.0,
+                    param7: 0.0,
+                    command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                    target_system: self.target_system,
+                    target_component: self.target_component,
+                    confirmation: 0,
+                });
+                self.write(&msg, out)
+            }
+        }
     }
 
     /// `HEARTBEAT` (0) as an onboard controller (`MAV_TYPE_ONBOARD_CONTROLLER`, `MAV_AUTOPILOT_INVALID`),
@@ -350,6 +407,23 @@ mod tests {
         assert_eq!((m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate), (0.5, 1.0, -0.25));
         assert!((m.thrust - 0.25).abs() < 1e-6);
         assert_eq!(m.type_mask.bits(), 128);
+    }
+
+    #[test]
+    fn failsafe_setpoints_become_level_attitude_and_disarm() {
+        let mut ep = MavEndpoint::new(42, 191, 1, 1);
+        let mut buf = [0u8; MAX_FRAME_LEN];
+        let n = ep.setpoint(7, &Setpoint::Level { thrust_mps2: 8.5 }, 1.0, &scaling(), &mut buf).unwrap();
+        let got = decode(&buf[..n]);
+        let Ok(Received { message: MavMessage::SET_ATTITUDE_TARGET(m), .. }) = &got[0] else { panic!("{got:?}") };
+        assert_eq!(m.type_mask.bits(), 7, "body rates ignored, attitude used");
+        assert!((m.q[0] - 0.5f32.cos()).abs() < 1e-6 && (m.q[3] - 0.5f32.sin()).abs() < 1e-6);
+        assert_eq!((m.q[1], m.q[2]), (0.0, 0.0), "level: no roll, no pitch");
+        assert!((m.thrust - 8.5 * 0.752 / 34.0).abs() < 1e-5);
+        let n = ep.setpoint(8, &Setpoint::Disarm, 0.0, &scaling(), &mut buf).unwrap();
+        let got = decode(&buf[..n]);
+        let Ok(Received { message: MavMessage::COMMAND_LONG(c), .. }) = &got[0] else { panic!("{got:?}") };
+        assert_eq!((c.command as u32, c.param1), (400, 0.0));
     }
 
     #[test]

@@ -1,0 +1,98 @@
+//! Event sources and the per-period stack: sources append `(x, y, t, p)` events on the companion's
+//! clock (µs since start); [`EventWindow`] keeps the ones not yet used and fills the `evpilot-core`
+//! event stack of the control period that just ended.
+
+pub mod aedat4;
+pub mod udp;
+
+use evpilot_core::event_stack::{Event, EventStack, EventStackSpec, StackStats};
+
+use crate::CompanionError;
+
+/// Something that produces events.
+pub trait EventSource {
+    /// Appends the events that happened up to `now_us` (companion clock) to `out`, in time order.
+    fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<(), CompanionError>;
+}
+
+/// Events waiting to be stacked, and the stack of the last period.
+pub struct EventWindow {
+    spec: EventStackSpec,
+    pending: Vec<Event>,
+    counts: Vec<u16>,
+    last_arrival_us: Option<u64>,
+}
+
+impl EventWindow {
+    /// An empty window for stacks of `spec`.
+    pub fn new(spec: EventStackSpec) -> Self {
+        Self { spec, pending: Vec::with_capacity(1 << 16), counts: vec![0; spec.len()], last_arrival_us: None }
+    }
+
+    /// Polls `source` at `now_us`.
+    pub fn poll(&mut self, source: &mut dyn EventSource, now_us: u64) -> Result<(), CompanionError> {
+        let before = self.pending.len();
+        source.poll(now_us, &mut self.pending)?;
+        if self.pending.len() > before {
+            self.last_arrival_us = Some(now_us);
+        }
+        Ok(())
+    }
+
+    /// When events last arrived, µs.
+    pub fn last_arrival_us(&self) -> Option<u64> {
+        self.last_arrival_us
+    }
+
+    /// Fills the stack of the window `[now_us − window, now_us)`, drops the events it used or that are
+    /// older, and returns the counts with the stack's statistics.
+    pub fn stack(&mut self, now_us: u64) -> (&[u16], StackStats) {
+        let t0 = now_us.saturating_sub(u64::from(self.spec.window_us));
+        let used = self.pending.partition_point(|e| e.t_us < now_us);
+        let stats = match EventStack::new(self.spec, t0, &mut self.counts) {
+            Ok(mut stack) => {
+                stack.extend(&self.pending[..used]);
+                stack.stats()
+            }
+            Err(_) => StackStats::default(),
+        };
+        self.pending.drain(..used);
+        (&self.counts, stats)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Fixed(Vec<Event>);
+
+    impl EventSource for Fixed {
+        fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<(), CompanionError> {
+            let n = self.0.partition_point(|e| e.t_us <= now_us);
+            out.extend(self.0.drain(..n));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn each_period_stacks_its_own_events() {
+        let spec = EventStackSpec { sensor_width: 6, sensor_height: 3, downsample: 3, bins: 2, window_us: 20_000 };
+        let ev = |t_us, x, positive| Event { x, y: 1, t_us, positive };
+        let mut src = Fixed(vec![ev(1_000, 0, true), ev(15_000, 4, false), ev(19_999, 4, false), ev(25_000, 0, true)]);
+        let mut w = EventWindow::new(spec);
+        w.poll(&mut src, 20_000).unwrap();
+        assert_eq!(w.last_arrival_us(), Some(20_000));
+        let (counts, stats) = w.stack(20_000);
+        assert_eq!(stats.accepted, 3);
+        // Sensor pixel (0, 1) positive, first bin; (4, 1), stack pixel (1, 0), negative, second bin (HWC, channel = polarity × bins + bin).
+        let (c0, c1) =
+            (spec.index(0, 0, spec.channel(true, 0)).unwrap(), spec.index(4, 1, spec.channel(false, 1)).unwrap());
+        assert_eq!((counts[c0], counts[c1]), (1, 2));
+        assert_eq!(counts.iter().map(|&c| u32::from(c)).sum::<u32>(), 3);
+        w.poll(&mut src, 40_000).unwrap();
+        let (counts, stats) = w.stack(40_000);
+        assert_eq!(stats.accepted, 1, "the 25 ms event, and none of the first period's again");
+        assert_eq!(counts.iter().map(|&c| u32::from(c)).sum::<u32>(), 1);
+    }
+}
