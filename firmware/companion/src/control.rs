@@ -287,7 +287,8 @@ impl<'a> Companion<'a> {
             Setpoint::Level { thrust_mps2 } => (SetpointKind::Level, thrust_mps2, [0.0; 3]),
             Setpoint::Disarm => (SetpointKind::Disarm, 0.0, [0.0; 3]),
         };
-        let age = |t: Option<u64>| t.map_or(u16::MAX, |t| now_us.saturating_sub(t).div_ceil(1000).min(65_535) as u16);
+        // Ages as the failsafe sees them: differences of whole milliseconds.
+        let age = |t: Option<u64>| t.map_or(u16::MAX, |t| now_ms.saturating_sub(ms(t)).min(65_535) as u16);
         let period_us = self.cfg.period_us();
         let work_us = work_start.elapsed().as_micros() as u32;
         let mut flags = 0;

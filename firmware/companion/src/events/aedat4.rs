@@ -2,7 +2,7 @@
 //! recordings of our own (uncompressed, one event stream), e.g. of simulator flights for tests.
 //!
 //! Replay shifts the recording's timestamps so that its first event happens at the companion's
-//! start, then hands out each event once the companion clock has passed it. With `repeat`, the
+//! start (time 0), then hands out each event once the companion clock has passed it. With `repeat`, the
 //! recording starts again after its last event.
 
 use std::fs::File;
@@ -126,7 +126,7 @@ impl EventSource for Aedat4Replay {
                 Some(o) => o,
                 None => {
                     self.first_t_us = e.t_us as i64;
-                    *self.offset_us.insert(now_us as i64 - e.t_us as i64)
+                    *self.offset_us.insert(-(e.t_us as i64))
                 }
             };
             let t = e.t_us as i64 + offset;
@@ -219,14 +219,14 @@ mod tests {
         let mut replay = Aedat4Replay::open(&path, 48, 36, false).unwrap();
         let mut out = Vec::new();
         replay.poll(500, &mut out).unwrap();
-        assert_eq!(out.len(), 1, "the first event is pinned to the first poll");
-        assert_eq!(out[0].t_us, 500);
-        replay.poll(500 + 37 * 100, &mut out).unwrap();
+        assert_eq!(out.len(), 14, "the first event is pinned to time 0, one every 37 µs");
+        assert_eq!((out[0].t_us, out[13].t_us), (0, 481));
+        replay.poll(37 * 100, &mut out).unwrap();
         assert_eq!(out.len(), 101, "events are handed out when their time has come");
         replay.poll(10_000_000, &mut out).unwrap();
         assert_eq!(out.len(), ev.len());
         for (a, b) in out.iter().zip(&ev) {
-            assert_eq!((a.x, a.y, a.positive, a.t_us + 1_000_000 - 500), (b.x, b.y, b.positive, b.t_us));
+            assert_eq!((a.x, a.y, a.positive, a.t_us + 1_000_000), (b.x, b.y, b.positive, b.t_us));
         }
         let mut repeat = Aedat4Replay::open(&path, 48, 36, true).unwrap();
         let mut out = Vec::new();
