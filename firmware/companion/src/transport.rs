@@ -69,7 +69,16 @@ impl Transport {
         };
         match r {
             Ok(n) => Ok(n),
-            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => Ok(0),
+            // Nothing yet; or (UDP) the flight controller's port was closed when we last sent, which the
+            // link timeout handles.
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted | ErrorKind::ConnectionRefused
+                ) =>
+            {
+                Ok(0)
+            }
             Err(e) => Err(io_error("reading from the flight controller")(e)),
         }
     }
