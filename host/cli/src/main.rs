@@ -12,6 +12,7 @@ mod dataset_cmd;
 mod events_cmd;
 mod experiment_cmd;
 mod export_cmd;
+mod log_cmd;
 mod offline_cmd;
 mod online_cmd;
 mod pipeline;
@@ -76,6 +77,9 @@ enum Command {
     /// Fly the exported blob in the software-in-the-loop harness (events rendered online, MSP to the
     /// simulated flight controller) on the 20 test forests, beside the float student it came from.
     Sil(sil_cmd::SilArgs),
+    /// Read a flight log of the companion or of `sil`: `summary`, `plot` (trajectory, commands,
+    /// latency histogram) or `csv`.
+    Log(log_cmd::LogArgs),
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
@@ -135,6 +139,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Export(args) => export_cmd::run(&args),
         Command::Experiment(args) => experiment_cmd::run(&args),
         Command::Sil(args) => sil_cmd::run(&args),
+        Command::Log(args) => log_cmd::run(&args),
         Command::Events(args) => events_cmd::run(&args),
         Command::Render(args) => render_cmd::run(&args),
         Command::Bench { what: BenchCommand::Sim(args) } => bench::sim(&args),

@@ -128,7 +128,7 @@ pub fn plot(log_csv: &Path, out_svg: &Path, title: &str) -> Result<(), LearnErro
 }
 
 /// Rasterises an SVG file to PNG with resvg (text in the system's sans-serif font).
-fn svg_to_png(svg: &Path, png: &Path) -> Result<(), String> {
+pub fn svg_to_png(svg: &Path, png: &Path) -> Result<(), String> {
     use resvg::{tiny_skia, usvg};
     let data = std::fs::read(svg).map_err(|e| e.to_string())?;
     let mut opt = usvg::Options::default();
