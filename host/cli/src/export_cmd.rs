@@ -378,7 +378,51 @@ pub fn export(
         sensitivity,
     };
     write_atomic(out, &blob_bytes)?;
+    let companion = out.with_file_name("companion.toml");
+    write_atomic(&companion, companion_template(&model, pilot.student().cfg.state, out).as_bytes())?;
     Ok(report)
+}
+
+/// A `companion.toml` for `evpilot-companion` flying the blob at `blob` on the run's platform: the
+/// action scaling, control rate, event stack and state inputs the student was trained with, and
+/// placeholders (UDP sources, an MSP serial port) to edit for the aircraft.
+pub fn companion_template(model: &EnvModel, state: evpilot_learn::student::StateInputs, blob: &Path) -> String {
+    let q = &model.quad;
+    let cam = &model.cfg.camera;
+    let state = serde_json::to_value(state).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
+    let [rx, ry, rz] = q.scaling.rate_max_rad_s;
+    format!(
+        "# evpilot-companion configuration for {blob} (written by `evpilot export`).\n\
+         # Run: evpilot-companion --config companion.toml --blob {blob}\n\
+         # The [platform], [model], [control] rate and [events] stack come from the training run: keep them.\n\
+         # Sources, the flight-controller port and the rates to match Betaflight's are placeholders.\n\n\
+         [platform]\nmass_kg = {mass}\nthrust_max_total_n = {thrust}\nrate_max_rad_s = [{rx}, {ry}, {rz}]\n\
+         gravity_mps2 = {g}\n\n\
+         [model]\nstate_inputs = \"{state}\"\n\n\
+         [control]\nrate_hz = {hz}\ncommand_world_mps = [{speed}, 0.0, 0.0]\n\n\
+         [events]\n# \"aedat4\" (path = ...) replays a recording; \"udp\" takes live 16-byte events.\n\
+         source = \"udp\"\nbind = \"0.0.0.0:7000\"\n\
+         sensor_width = {w}\nsensor_height = {h}\ndownsample = {ds}\nbins = {bins}\n\n\
+         [state]\n# \"mavlink\" reads ATTITUDE + LOCAL_POSITION_NED from a PX4/ArduPilot [fc].\n\
+         source = \"udp\"\nbind = \"0.0.0.0:7001\"\n\n\
+         [fc]\nprotocol = \"msp\"\ntransport = \"serial\"\nport = \"/dev/ttyTHS1\"\nbaud = 115200\n\
+         # Betaflight ACTUAL rates: center = max with expo 0 makes the stick → rate map linear.\n\
+         rates_center_deg_s = [670.0, 670.0, 670.0]\nrates_max_deg_s = [670.0, 670.0, 670.0]\n\
+         rates_expo = [0.0, 0.0, 0.0]\nthrottle_min_us = 1050\nthrottle_max_us = 2000\n\n\
+         [failsafe]\nstale_events_ms = {stale}\nstale_state_ms = {stale}\n\n\
+         [log]\npath = \"flight-{{time}}.evlog\"\n",
+        blob = blob.display(),
+        mass = q.mass_kg,
+        thrust = 4.0 * q.thrust_max_n(),
+        g = q.gravity_mps2,
+        hz = (1.0 / q.control_dt_s).round(),
+        speed = model.cfg.task.eval_speed_mps,
+        w = cam.width_px,
+        h = cam.height_px,
+        ds = cam.downsample,
+        bins = cam.bins,
+        stale = (3000.0 * q.control_dt_s).round(),
+    )
 }
 
 /// Shards of the run's dataset the main job's export calibrates on and checks on.
@@ -439,6 +483,27 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     const HWC: [usize; 3] = [12, 16, 4];
+
+    /// The companion.toml the export writes parses in the companion with the run's action scaling,
+    /// event stack and state inputs.
+    #[test]
+    fn the_companion_template_parses_with_the_runs_contracts() {
+        use evpilot_companion::config::{CompanionConfig, StateInputs as CompanionState};
+        use evpilot_learn::student::StateInputs;
+        let cfg =
+            PipelineConfig::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/quick.toml"))).unwrap();
+        let model = EnvModel::new(cfg.sim.clone()).unwrap();
+        for (state, companion_state) in
+            [(StateInputs::NoVelocities, CompanionState::NoVelocities), (StateInputs::Full, CompanionState::Full)]
+        {
+            let text = companion_template(&model, state, Path::new("runs/quick/export/model.evb"));
+            let c = CompanionConfig::from_toml_str(&text).unwrap_or_else(|e| panic!("{e}\n{text}"));
+            assert_eq!(c.model.state_inputs, companion_state);
+            assert_eq!(c.scaling(), model.quad.scaling);
+            assert_eq!(c.event_spec(), model.cfg.camera.spec(model.quad.control_dt_s));
+            assert_eq!(c.model.state_inputs.len(), state.obs_indices().len());
+        }
+    }
 
     /// A small student of the real architecture (squeeze-excite, two ConvGRUs, full state inputs)
     /// with BatchNorm statistics and weights perturbed away from their initial values, saved to disk.

@@ -168,6 +168,9 @@ fn csv(f: &Flight) -> String {
     s
 }
 
+/// A plotted command: name, colour and the value of a record.
+type CommandSeries = (&'static str, RGBColor, fn(&LogRecord) -> f32);
+
 /// Bounds of `values` with a margin, or `fallback` when there are none.
 fn bounds(values: impl Iterator<Item = f32>, fallback: (f64, f64)) -> (f64, f64) {
     let (lo, hi) =
@@ -249,7 +252,7 @@ fn draw(f: &Flight, out: &Path) -> Result<(), Box<dyn std::error::Error>> {
             .filter(|x| x.setpoint != SetpointKind::Policy)
             .map(|x| Rectangle::new([(t_s(x) - period_s, c0), (t_s(x), c1)], RGBColor(255, 200, 200).filled())),
     )?;
-    let series: [(&str, RGBColor, fn(&LogRecord) -> f32); 4] = [
+    let series: [CommandSeries; 4] = [
         ("thrust / 4 (m/s²)", BLACK, |x| x.thrust_mps2 / 4.0),
         ("roll rate", RED, |x| x.rate_rad_s[0]),
         ("pitch rate", GREEN, |x| x.rate_rad_s[1]),
