@@ -109,12 +109,24 @@ pub struct ControlConfig {
     pub rate_hz: u16,
     /// Commanded velocity in the world frame (x forward, z up), m/s: direction × target speed.
     pub command_world_mps: [f32; 3],
+    /// What paces the loop.
+    pub clock: Clock,
 }
 
 impl Default for ControlConfig {
     fn default() -> Self {
-        Self { rate_hz: 50, command_world_mps: [8.0, 0.0, 0.0] }
+        Self { rate_hz: 50, command_world_mps: [8.0, 0.0, 0.0], clock: Clock::Wall }
     }
+}
+
+/// What paces the control loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Clock {
+    /// The monotonic clock, at `rate_hz` (flight).
+    Wall,
+    /// The tick records of a UDP event source (a simulator in lockstep, e.g. `evpilot sil --process`).
+    Lockstep,
 }
 
 /// Where events come from.
@@ -426,6 +438,9 @@ impl CompanionConfig {
             return Err(bad("state.source", "\"udp\" when fc.protocol is \"msp\" (Betaflight sends no MAVLink state)"));
         }
         let e = &self.events;
+        if self.control.clock == Clock::Lockstep && e.source != EventSourceKind::Udp {
+            return Err(bad("control.clock", "\"wall\" unless events.source is \"udp\" (ticks come with the events)"));
+        }
         match e.source {
             EventSourceKind::Aedat4 if e.path.is_none() => return Err(bad("events.path", "a recording's path")),
             EventSourceKind::Udp if e.bind.is_none() => return Err(bad("events.bind", "an address to bind")),

@@ -19,7 +19,7 @@ use evpilot_core::rc::RcMapper;
 use evpilot_core::{ActionScaling, CtbrCommand};
 
 use crate::CompanionError;
-use crate::config::{CompanionConfig, ProtocolConfig};
+use crate::config::{Clock, CompanionConfig, ProtocolConfig};
 use crate::events::{EventSource, EventWindow};
 use crate::flight_log::FlightLogWriter;
 use crate::state::{StateTracker, UdpState};
@@ -332,9 +332,41 @@ impl<'a> Companion<'a> {
     }
 }
 
-/// Runs `companion` at its configured rate until `stop` is set or `duration` has passed, and
-/// returns the timing summary.
+impl RunSummary {
+    fn add(&mut self, record: &LogRecord) {
+        self.steps += 1;
+        self.work_us.push(record.work_us);
+        self.policy_us.push(record.policy_us);
+        if record.flags & FLAG_DEADLINE_MISSED != 0 {
+            self.deadline_misses += 1;
+        }
+        if record.setpoint != SetpointKind::Policy {
+            self.failsafe_steps += 1;
+        }
+    }
+}
+
+/// With a lockstep clock, how long to wait for the first tick, and for the next one once ticks came.
+const FIRST_TICK_TIMEOUT: Duration = Duration::from_secs(60);
+const NEXT_TICK_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Runs `companion` until `stop` is set or `duration` has passed — at its configured rate on the
+/// wall clock, or on each lockstep tick (ending when ticks stop coming) — and returns the summary.
 pub fn run(
+    companion: &mut Companion<'_>,
+    duration: Option<Duration>,
+    stop: &AtomicBool,
+) -> Result<RunSummary, CompanionError> {
+    let mut summary = match companion.cfg.control.clock {
+        Clock::Wall => run_wall(companion, duration, stop)?,
+        Clock::Lockstep => run_lockstep(companion, duration, stop)?,
+    };
+    summary.send_errors = companion.send_errors;
+    summary.transitions = companion.transitions;
+    Ok(summary)
+}
+
+fn run_wall(
     companion: &mut Companion<'_>,
     duration: Option<Duration>,
     stop: &AtomicBool,
@@ -348,27 +380,44 @@ pub fn run(
         if duration.is_some_and(|d| due.duration_since(start) > d) {
             break;
         }
-        let now = Instant::now();
-        if let Some(wait) = due.checked_duration_since(now) {
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }
         let now = Instant::now();
         let late = now.saturating_duration_since(due);
         let record = companion.step(now.duration_since(start).as_micros() as u64, late.as_micros() as u32)?;
-        summary.steps += 1;
-        summary.work_us.push(record.work_us);
-        summary.policy_us.push(record.policy_us);
-        if record.flags & FLAG_DEADLINE_MISSED != 0 {
-            summary.deadline_misses += 1;
-        }
-        if record.setpoint != SetpointKind::Policy {
-            summary.failsafe_steps += 1;
-        }
+        summary.add(&record);
         // Periods that are already over are skipped, not run back to back.
         let elapsed = Instant::now().duration_since(start);
         k = k.max((elapsed.as_micros() / period.as_micros()) as u32) + 1;
     }
-    summary.send_errors = companion.send_errors;
-    summary.transitions = companion.transitions;
+    Ok(summary)
+}
+
+fn run_lockstep(
+    companion: &mut Companion<'_>,
+    duration: Option<Duration>,
+    stop: &AtomicBool,
+) -> Result<RunSummary, CompanionError> {
+    let start = Instant::now();
+    let mut last_tick = start;
+    let mut now_us = 0;
+    let mut summary = RunSummary::default();
+    while !stop.load(Ordering::Relaxed) && duration.is_none_or(|d| start.elapsed() < d) {
+        companion.window.poll(companion.io.events.as_mut(), now_us)?;
+        let Some(tick_us) = companion.io.events.take_tick() else {
+            let timeout = if summary.steps == 0 { FIRST_TICK_TIMEOUT } else { NEXT_TICK_TIMEOUT };
+            if last_tick.elapsed() > timeout {
+                tracing::info!(steps = summary.steps, "no lockstep tick for {timeout:?}: done");
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(100));
+            continue;
+        };
+        last_tick = Instant::now();
+        now_us = tick_us;
+        companion.window.mark_alive(tick_us);
+        summary.add(&companion.step(tick_us, 0)?);
+    }
     Ok(summary)
 }

@@ -7,7 +7,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use evpilot_companion::config::{self, EventSourceKind, ProtocolConfig, StateSourceKind};
+use evpilot_companion::config::{self, Clock, EventSourceKind, ProtocolConfig, StateSourceKind};
 use evpilot_companion::control::{self, Companion, Io, quantile};
 use evpilot_companion::events::EventSource;
 use evpilot_companion::events::aedat4::Aedat4Replay;
@@ -58,7 +58,10 @@ fn main() -> Result<()> {
             let path = cfg.events.path.clone().unwrap_or_default();
             Box::new(Aedat4Replay::open(&path, cfg.events.sensor_width, cfg.events.sensor_height, cfg.events.repeat)?)
         }
-        EventSourceKind::Udp => Box::new(UdpEvents::bind(cfg.events.bind.as_deref().unwrap_or_default())?),
+        EventSourceKind::Udp => Box::new(UdpEvents::bind(
+            cfg.events.bind.as_deref().unwrap_or_default(),
+            cfg.control.clock == Clock::Lockstep,
+        )?),
     };
     let udp_state = match cfg.state.source {
         StateSourceKind::Udp => Some(UdpState::bind(cfg.state.bind.as_deref().unwrap_or_default())?),

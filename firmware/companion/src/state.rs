@@ -2,18 +2,15 @@
 //! controller (NED/FRD, converted), or taken whole from an external positioning system's UDP
 //! datagrams. A state is as fresh as its stalest part.
 //!
-//! UDP state datagram (60 bytes, little-endian, evpilot's frames): `t_us: u64`, `pos_world_m: f32×3`,
-//! `q_world_body: f32×4 (w, x, y, z)`, `vel_world_mps: f32×3`, `omega_body_rad_s: f32×3`.
+//! UDP state datagrams are `evpilot_core::wire::StateDatagram`s.
 
 use std::net::UdpSocket;
 
 use evpilot_core::mav::StateUpdate;
+use evpilot_core::wire::{STATE_DATAGRAM_LEN, StateDatagram};
 
 use crate::vehicle::{Mat3, VehicleState, flip, flip_rotation, rotate, rotation_of_euler, rotation_of_quaternion};
 use crate::{CompanionError, io_error};
-
-/// Bytes of a UDP state datagram.
-pub const STATE_DATAGRAM_LEN: usize = 60;
 
 /// The latest state and when each part arrived (companion clock, µs).
 #[derive(Clone, Copy, Debug, Default)]
@@ -65,29 +62,24 @@ impl StateTracker {
 
 /// The datagram of `v` at sender time `t_us`, attitude as the quaternion `q_wxyz`.
 pub fn encode_datagram(t_us: u64, v: &VehicleState, q_wxyz: [f32; 4]) -> [u8; STATE_DATAGRAM_LEN] {
-    let mut out = [0u8; STATE_DATAGRAM_LEN];
-    out[..8].copy_from_slice(&t_us.to_le_bytes());
-    let values = v.pos_world_m.iter().chain(&q_wxyz).chain(&v.vel_world_mps).chain(&v.omega_body_rad_s);
-    for (chunk, x) in out[8..].chunks_exact_mut(4).zip(values) {
-        chunk.copy_from_slice(&x.to_le_bytes());
+    StateDatagram {
+        t_us,
+        pos_world_m: v.pos_world_m,
+        q_world_body: q_wxyz,
+        vel_world_mps: v.vel_world_mps,
+        omega_body_rad_s: v.omega_body_rad_s,
     }
-    out
+    .encode()
 }
 
 /// The state in a datagram, if it has the right length.
 pub fn decode_datagram(bytes: &[u8]) -> Option<VehicleState> {
-    if bytes.len() != STATE_DATAGRAM_LEN {
-        return None;
-    }
-    let f: [f32; 13] = std::array::from_fn(|i| {
-        let c = &bytes[8 + 4 * i..12 + 4 * i];
-        f32::from_le_bytes([c[0], c[1], c[2], c[3]])
-    });
+    let d = StateDatagram::decode(bytes)?;
     Some(VehicleState {
-        pos_world_m: [f[0], f[1], f[2]],
-        r_world_body: rotation_of_quaternion([f[3], f[4], f[5], f[6]]),
-        vel_world_mps: [f[7], f[8], f[9]],
-        omega_body_rad_s: [f[10], f[11], f[12]],
+        pos_world_m: d.pos_world_m,
+        r_world_body: rotation_of_quaternion(d.q_world_body),
+        vel_world_mps: d.vel_world_mps,
+        omega_body_rad_s: d.omega_body_rad_s,
     })
 }
 

@@ -108,7 +108,8 @@ impl Aedat4Replay {
 }
 
 impl EventSource for Aedat4Replay {
-    fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<(), CompanionError> {
+    fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<bool, CompanionError> {
+        let before = out.len();
         while !self.ended {
             if self.next >= self.packet.len() {
                 if !self.read_packet()? {
@@ -137,7 +138,8 @@ impl EventSource for Aedat4Replay {
             self.last_t_us = e.t_us as i64;
             self.next += 1;
         }
-        Ok(())
+        // The recording is live until its end; then only what this poll handed out counts.
+        Ok(!self.ended || out.len() > before)
     }
 }
 

@@ -11,8 +11,15 @@ use crate::CompanionError;
 
 /// Something that produces events.
 pub trait EventSource {
-    /// Appends the events that happened up to `now_us` (companion clock) to `out`, in time order.
-    fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<(), CompanionError>;
+    /// Appends the events that happened up to `now_us` (companion clock) to `out`, in time order;
+    /// returns whether the source delivered anything (a live camera delivers packets even when the
+    /// scene does not move).
+    fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<bool, CompanionError>;
+
+    /// In lockstep, the end time of the next complete control window, µs.
+    fn take_tick(&mut self) -> Option<u64> {
+        None
+    }
 }
 
 /// Events waiting to be stacked, and the stack of the last period.
@@ -31,15 +38,18 @@ impl EventWindow {
 
     /// Polls `source` at `now_us`.
     pub fn poll(&mut self, source: &mut dyn EventSource, now_us: u64) -> Result<(), CompanionError> {
-        let before = self.pending.len();
-        source.poll(now_us, &mut self.pending)?;
-        if self.pending.len() > before {
+        if source.poll(now_us, &mut self.pending)? {
             self.last_arrival_us = Some(now_us);
         }
         Ok(())
     }
 
-    /// When events last arrived, µs.
+    /// Records that the source delivered at `now_us` (a lockstep tick is a delivery).
+    pub fn mark_alive(&mut self, now_us: u64) {
+        self.last_arrival_us = Some(now_us);
+    }
+
+    /// When the source last delivered, µs.
     pub fn last_arrival_us(&self) -> Option<u64> {
         self.last_arrival_us
     }
@@ -68,10 +78,10 @@ mod tests {
     struct Fixed(Vec<Event>);
 
     impl EventSource for Fixed {
-        fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<(), CompanionError> {
+        fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<bool, CompanionError> {
             let n = self.0.partition_point(|e| e.t_us <= now_us);
             out.extend(self.0.drain(..n));
-            Ok(())
+            Ok(n > 0)
         }
     }
 

@@ -1,26 +1,23 @@
-//! Events over UDP: each datagram holds whole 16-byte records, little-endian
-//! `t_us: u64, x: u16, y: u16, polarity: u8 (1 = ON), 3 padding bytes`, in time order. Timestamps are
-//! the sender's; the first event received is pinned to the companion clock at its arrival.
+//! Events over UDP in `evpilot_core::wire`'s records. With a wall clock, the sender's timestamps are
+//! shifted so that the first event received happens at its arrival; in lockstep they are the
+//! companion's clock, and tick records say when each control window is complete.
 
+use std::collections::VecDeque;
 use std::net::UdpSocket;
 
 use evpilot_core::event_stack::Event;
+use evpilot_core::wire::{EVENT_RECORD_LEN, EventRecord, decode_event_record, encode_event_record};
 
 use super::EventSource;
 use crate::{CompanionError, io_error};
 
-/// Bytes per event record.
-pub const RECORD_LEN: usize = 16;
 /// Largest datagram read.
 const MAX_DATAGRAM: usize = 65_536;
 
-/// Appends the records of `events` to `out` (at most `MAX_DATAGRAM / RECORD_LEN` per datagram).
+/// Appends the records of `events` to `out`.
 pub fn encode(events: &[Event], out: &mut Vec<u8>) {
     for e in events {
-        out.extend_from_slice(&e.t_us.to_le_bytes());
-        out.extend_from_slice(&e.x.to_le_bytes());
-        out.extend_from_slice(&e.y.to_le_bytes());
-        out.extend_from_slice(&[u8::from(e.positive), 0, 0, 0]);
+        out.extend_from_slice(&encode_event_record(&EventRecord::Event(*e)));
     }
 }
 
@@ -28,17 +25,20 @@ pub fn encode(events: &[Event], out: &mut Vec<u8>) {
 pub struct UdpEvents {
     socket: UdpSocket,
     buf: Vec<u8>,
+    lockstep: bool,
     offset_us: Option<i64>,
-    /// Datagrams whose length was not a multiple of the record length.
+    ticks: VecDeque<u64>,
+    /// Datagrams whose length was not a multiple of the record length, or with unknown records.
     pub malformed: u64,
 }
 
 impl UdpEvents {
-    /// Binds `addr`.
-    pub fn bind(addr: &str) -> Result<Self, CompanionError> {
+    /// Binds `addr`; `lockstep` takes the sender's clock as the companion's.
+    pub fn bind(addr: &str, lockstep: bool) -> Result<Self, CompanionError> {
         let socket = UdpSocket::bind(addr).map_err(io_error(format!("binding the event socket {addr}")))?;
         socket.set_nonblocking(true).map_err(io_error("event socket"))?;
-        Ok(Self { socket, buf: vec![0; MAX_DATAGRAM], offset_us: None, malformed: 0 })
+        let offset_us = lockstep.then_some(0);
+        Ok(Self { socket, buf: vec![0; MAX_DATAGRAM], lockstep, offset_us, ticks: VecDeque::new(), malformed: 0 })
     }
 
     /// The bound address.
@@ -48,28 +48,36 @@ impl UdpEvents {
 }
 
 impl EventSource for UdpEvents {
-    fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<(), CompanionError> {
+    fn poll(&mut self, now_us: u64, out: &mut Vec<Event>) -> Result<bool, CompanionError> {
+        let mut alive = false;
         loop {
             let n = match self.socket.recv(&mut self.buf) {
                 Ok(n) => n,
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return Ok(()),
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return Ok(alive),
                 Err(e) => return Err(io_error("receiving events")(e)),
             };
-            if n % RECORD_LEN != 0 {
+            if n % EVENT_RECORD_LEN != 0 {
                 self.malformed += 1;
                 continue;
             }
-            for r in self.buf[..n].chunks_exact(RECORD_LEN) {
-                let t = u64::from_le_bytes([r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]]) as i64;
-                let offset = *self.offset_us.get_or_insert(now_us as i64 - t);
-                out.push(Event {
-                    t_us: (t + offset).max(0) as u64,
-                    x: u16::from_le_bytes([r[8], r[9]]),
-                    y: u16::from_le_bytes([r[10], r[11]]),
-                    positive: r[12] == 1,
-                });
+            // A datagram, even an empty one, shows the camera is alive.
+            alive = true;
+            for r in self.buf[..n].chunks_exact(EVENT_RECORD_LEN) {
+                match decode_event_record(r) {
+                    Some(EventRecord::Event(e)) => {
+                        let offset = *self.offset_us.get_or_insert(now_us as i64 - e.t_us as i64);
+                        out.push(Event { t_us: (e.t_us as i64 + offset).max(0) as u64, ..e });
+                    }
+                    Some(EventRecord::Tick(t_us)) if self.lockstep => self.ticks.push_back(t_us),
+                    Some(EventRecord::Tick(_)) => {}
+                    None => self.malformed += 1,
+                }
             }
         }
+    }
+
+    fn take_tick(&mut self) -> Option<u64> {
+        self.ticks.pop_front()
     }
 }
 
@@ -77,9 +85,21 @@ impl EventSource for UdpEvents {
 mod tests {
     use super::*;
 
+    fn receive(src: &mut UdpEvents, now_us: u64, until: impl Fn(&UdpEvents, &[Event]) -> bool) -> Vec<Event> {
+        let mut out = Vec::new();
+        for _ in 0..200 {
+            src.poll(now_us, &mut out).unwrap();
+            if until(src, &out) {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        out
+    }
+
     #[test]
     fn datagrams_decode_and_malformed_ones_are_counted() {
-        let mut src = UdpEvents::bind("127.0.0.1:0").unwrap();
+        let mut src = UdpEvents::bind("127.0.0.1:0", false).unwrap();
         let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
         let ev =
             [Event { x: 3, y: 4, t_us: 5_000, positive: true }, Event { x: 9, y: 1, t_us: 7_000, positive: false }];
@@ -88,17 +108,25 @@ mod tests {
         let to = src.local_addr().unwrap();
         tx.send_to(&bytes, to).unwrap();
         tx.send_to(&bytes[..5], to).unwrap();
-        let mut out = Vec::new();
-        for _ in 0..100 {
-            src.poll(100_000, &mut out).unwrap();
-            if src.malformed == 1 {
-                break;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
+        let out = receive(&mut src, 100_000, |s, _| s.malformed == 1);
         assert_eq!(src.malformed, 1);
         assert_eq!(out.len(), 2);
         assert_eq!((out[0].x, out[0].y, out[0].positive, out[0].t_us), (3, 4, true, 100_000));
         assert_eq!((out[1].x, out[1].positive, out[1].t_us), (9, false, 102_000));
+        assert_eq!(src.take_tick(), None);
+    }
+
+    #[test]
+    fn lockstep_keeps_the_senders_clock_and_queues_ticks() {
+        let mut src = UdpEvents::bind("127.0.0.1:0", true).unwrap();
+        let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut bytes = Vec::new();
+        encode(&[Event { x: 1, y: 2, t_us: 15_000, positive: false }], &mut bytes);
+        bytes.extend_from_slice(&encode_event_record(&EventRecord::Tick(20_000)));
+        tx.send_to(&bytes, src.local_addr().unwrap()).unwrap();
+        tx.send_to(&[], src.local_addr().unwrap()).unwrap();
+        let out = receive(&mut src, 999_999, |_, o| !o.is_empty());
+        assert_eq!(out[0].t_us, 15_000);
+        assert_eq!((src.take_tick(), src.take_tick()), (Some(20_000), None));
     }
 }

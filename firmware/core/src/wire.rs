@@ -1,0 +1,137 @@
+//! The companion's UDP inputs, byte for byte, shared by the companion (reader) and the SIL harness
+//! (writer). Layout in `docs/formats.md`.
+//!
+//! - **Events:** a datagram holds whole 16-byte records, little-endian
+//!   `t_us: u64, x: u16, y: u16, kind: u8, 3 padding bytes`, where `kind` is 1 for an ON event, 0 for
+//!   OFF, and 2 for a *tick*: "the control window ending at `t_us` is complete" (`x`, `y` unused) —
+//!   a lockstep simulator's clock.
+//! - **State:** a 60-byte datagram, little-endian, evpilot's frames: `t_us: u64`, `pos_world_m: f32×3`,
+//!   `q_world_body: f32×4 (w, x, y, z)`, `vel_world_mps: f32×3`, `omega_body_rad_s: f32×3`.
+
+use crate::event_stack::Event;
+
+/// Bytes per event record.
+pub const EVENT_RECORD_LEN: usize = 16;
+/// Bytes of a state datagram.
+pub const STATE_DATAGRAM_LEN: usize = 60;
+
+/// One record of an event datagram.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EventRecord {
+    /// A camera event.
+    Event(Event),
+    /// The window ending at this time (µs) is complete.
+    Tick(u64),
+}
+
+/// The bytes of `record`.
+pub fn encode_event_record(record: &EventRecord) -> [u8; EVENT_RECORD_LEN] {
+    let (t_us, x, y, kind) = match *record {
+        EventRecord::Event(e) => (e.t_us, e.x, e.y, u8::from(e.positive)),
+        EventRecord::Tick(t_us) => (t_us, u16::MAX, u16::MAX, 2),
+    };
+    let mut out = [0u8; EVENT_RECORD_LEN];
+    out[..8].copy_from_slice(&t_us.to_le_bytes());
+    out[8..10].copy_from_slice(&x.to_le_bytes());
+    out[10..12].copy_from_slice(&y.to_le_bytes());
+    out[12] = kind;
+    out
+}
+
+/// The record in `bytes` (at least [`EVENT_RECORD_LEN`] long), `None` for an unknown kind.
+pub fn decode_event_record(bytes: &[u8]) -> Option<EventRecord> {
+    let b = bytes.get(..EVENT_RECORD_LEN)?;
+    let mut t = [0u8; 8];
+    t.copy_from_slice(&b[..8]);
+    let t_us = u64::from_le_bytes(t);
+    let (x, y) = (u16::from_le_bytes([b[8], b[9]]), u16::from_le_bytes([b[10], b[11]]));
+    match b[12] {
+        0 | 1 => Some(EventRecord::Event(Event { x, y, t_us, positive: b[12] == 1 })),
+        2 => Some(EventRecord::Tick(t_us)),
+        _ => None,
+    }
+}
+
+/// A vehicle state on the wire.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StateDatagram {
+    /// Sender time, µs.
+    pub t_us: u64,
+    /// Position, m, world frame (x forward, z up).
+    pub pos_world_m: [f32; 3],
+    /// Attitude body (FLU) → world, unit quaternion `[w, x, y, z]`.
+    pub q_world_body: [f32; 4],
+    /// Velocity, m/s, world frame.
+    pub vel_world_mps: [f32; 3],
+    /// Angular velocity, rad/s, body frame.
+    pub omega_body_rad_s: [f32; 3],
+}
+
+impl StateDatagram {
+    /// The datagram's bytes.
+    pub fn encode(&self) -> [u8; STATE_DATAGRAM_LEN] {
+        let mut out = [0u8; STATE_DATAGRAM_LEN];
+        out[..8].copy_from_slice(&self.t_us.to_le_bytes());
+        let values =
+            self.pos_world_m.iter().chain(&self.q_world_body).chain(&self.vel_world_mps).chain(&self.omega_body_rad_s);
+        for (chunk, x) in out[8..].chunks_exact_mut(4).zip(values) {
+            chunk.copy_from_slice(&x.to_le_bytes());
+        }
+        out
+    }
+
+    /// Parses a datagram; `None` unless it is exactly [`STATE_DATAGRAM_LEN`] bytes.
+    pub fn decode(bytes: &[u8]) -> Option<Self> {
+        if bytes.len() != STATE_DATAGRAM_LEN {
+            return None;
+        }
+        let mut t = [0u8; 8];
+        t.copy_from_slice(&bytes[..8]);
+        let mut f = [0f32; 13];
+        for (v, c) in f.iter_mut().zip(bytes[8..].chunks_exact(4)) {
+            *v = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+        }
+        Some(Self {
+            t_us: u64::from_le_bytes(t),
+            pos_world_m: [f[0], f[1], f[2]],
+            q_world_body: [f[3], f[4], f[5], f[6]],
+            vel_world_mps: [f[7], f[8], f[9]],
+            omega_body_rad_s: [f[10], f[11], f[12]],
+        })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_round_trip_with_a_fixed_layout() {
+        let e = EventRecord::Event(Event { x: 3, y: 513, t_us: 0x0102_0304_0506, positive: true });
+        let b = encode_event_record(&e);
+        assert_eq!(b, [6, 5, 4, 3, 2, 1, 0, 0, 3, 0, 1, 2, 1, 0, 0, 0]);
+        assert_eq!(decode_event_record(&b), Some(e));
+        let t = EventRecord::Tick(20_000);
+        assert_eq!(decode_event_record(&encode_event_record(&t)), Some(t));
+        let mut bad = b;
+        bad[12] = 7;
+        assert_eq!(decode_event_record(&bad), None);
+        assert_eq!(decode_event_record(&b[..15]), None);
+    }
+
+    #[test]
+    fn state_datagrams_round_trip() {
+        let s = StateDatagram {
+            t_us: 42,
+            pos_world_m: [1.0, 2.0, 3.0],
+            q_world_body: [1.0, 0.0, 0.0, 0.0],
+            vel_world_mps: [4.0, 5.0, 6.0],
+            omega_body_rad_s: [7.0, 8.0, 9.0],
+        };
+        let b = s.encode();
+        assert_eq!(&b[8..12], &1.0f32.to_le_bytes());
+        assert_eq!(StateDatagram::decode(&b), Some(s));
+        assert_eq!(StateDatagram::decode(&b[..59]), None);
+    }
+}
