@@ -2,11 +2,13 @@
 //! simulated flight controller → the simulator's motors — so that what flies in SIL is what flies on
 //! the drone. It owns the simulated flight controller, the (faulty) links and the closed-loop runner;
 //! it never bypasses the byte-level protocol between the companion side and the flight controller.
+//! Two modes: in-process ([`closed_loop`]) and process-level ([`process`], the real companion binary).
 
 pub mod blob_pilot;
 pub mod closed_loop;
 pub mod fc;
 pub mod link;
+pub mod process;
 
 use thiserror::Error;
 
@@ -22,4 +24,7 @@ pub enum HilError {
     /// The policy could not produce an action.
     #[error("policy: {0}")]
     Policy(String),
+    /// The companion process or its links failed (process-level loop).
+    #[error("process-level loop: {0}")]
+    Process(String),
 }

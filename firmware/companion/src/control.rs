@@ -414,6 +414,10 @@ fn run_lockstep(
             std::thread::sleep(Duration::from_micros(100));
             continue;
         };
+        // A repeated or stale tick (a simulator waiting for our first answer) is not a new window.
+        if summary.steps > 0 && tick_us <= now_us {
+            continue;
+        }
         last_tick = Instant::now();
         now_us = tick_us;
         companion.window.mark_alive(tick_us);

@@ -1,0 +1,365 @@
+//! The process-level closed loop: the real `evpilot-companion` binary flies the simulator. The
+//! harness is its world — it renders the event camera and sends each step's events, the vehicle
+//! state and a lockstep tick over UDP (`evpilot_core::wire`), and plays the flight controller on the
+//! other end of a pseudo-terminal: it decodes the companion's MSP, acknowledges every frame as
+//! Betaflight does, and drives the simulator through [`SimulatedFc`].
+//!
+//! Lockstep: the companion steps on each tick, on the stack of the window the tick closes, so it sees
+//! exactly the stacks of the in-process loop ([`crate::closed_loop::fly_msp_events`]); its command
+//! flies the next step. With `real_time`, the harness holds 50 Hz on the wall clock and counts the
+//! steps whose round trip (events out → frame back) overran the control period.
+//!
+//! The vehicle is held in place until the companion answers the first tick, which the harness repeats
+//! until then (the companion ignores ticks that are not later than the last).
+
+use std::io::{Read, Write};
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use evpilot_core::event_stack::{Event, EventStackSpec};
+use evpilot_core::flight_log;
+use evpilot_core::msp::{Direction, Frame, MSP_SET_RAW_RC, Version};
+use evpilot_core::wire::{EVENT_RECORD_LEN, EventRecord, StateDatagram, encode_event_record};
+use evpilot_core::{ActionScaling, CtbrCommand};
+use evpilot_sim::dynamics::QuadState;
+use evpilot_sim::events::camera_rig::EventCamera;
+use evpilot_sim::trajectory::Sample;
+use evpilot_sim::{Env, EnvModel, Scenario};
+use serialport::{SerialPort, TTYPort};
+
+use crate::HilError;
+use crate::closed_loop::{ClosedLoopRun, default_fc};
+use crate::fc::{FcConfig, SimulatedFc};
+
+/// Records per event datagram (under the 65,507-byte UDP limit).
+const RECORDS_PER_DATAGRAM: usize = 4000;
+/// How long the companion may take to send its first frame.
+const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+/// How long the harness waits for the answer to a tick before flying on without it.
+const ANSWER_TIMEOUT: Duration = Duration::from_millis(500);
+
+/// What the process-level loop runs and where it writes.
+#[derive(Clone, Debug)]
+pub struct ProcessSetup {
+    /// The `evpilot-companion` binary.
+    pub companion: PathBuf,
+    /// The weight blob it flies.
+    pub blob: PathBuf,
+    /// The blob's state inputs, as `companion.toml` names them (`none`, `no_velocities`, …, `full`).
+    pub state_inputs: String,
+    /// Directory for the companion's config, flight log and output.
+    pub work_dir: PathBuf,
+    /// Hold the control rate on the wall clock (else step as fast as the companion answers).
+    pub real_time: bool,
+}
+
+/// Result of one process-level flight.
+#[derive(Debug)]
+pub struct ProcessRun {
+    /// The flight; `policy_step_s` holds each step's round trip (tick sent → frame received), s.
+    pub run: ClosedLoopRun,
+    /// Steps whose round trip overran the control period.
+    pub late_steps: usize,
+    /// Ticks before the companion's first frame (the vehicle held in place).
+    pub hold_steps: usize,
+    /// The companion's flight log.
+    pub log: PathBuf,
+    /// What the companion printed on exit (its timing summary), if it exited by itself.
+    pub companion_output: String,
+}
+
+fn io(what: &str) -> impl FnOnce(std::io::Error) -> HilError + '_ {
+    move |e| HilError::Process(format!("{what}: {e}"))
+}
+
+/// The `companion.toml` the harness runs the companion with: the platform and FC settings of
+/// `model` and [`default_fc`], lockstep UDP inputs, MSP on `pty`.
+pub fn companion_config(model: &EnvModel, fc: &FcConfig, state_inputs: &str, ports: (u16, u16), pty: &str) -> String {
+    let q = &model.quad;
+    let cam = &model.cfg.camera;
+    let [rx, ry, rz] = q.scaling.rate_max_rad_s;
+    let r = &fc.rates;
+    format!(
+        "[platform]\nmass_kg = {}\nthrust_max_total_n = {}\nrate_max_rad_s = [{rx}, {ry}, {rz}]\ngravity_mps2 = {}\n\n\
+         [model]\nstate_inputs = \"{state_inputs}\"\n\n\
+         [control]\nrate_hz = {}\ncommand_world_mps = [{}, 0.0, 0.0]\nclock = \"lockstep\"\n\n\
+         [events]\nsource = \"udp\"\nbind = \"127.0.0.1:{}\"\nsensor_width = {}\nsensor_height = {}\ndownsample = {}\nbins = {}\n\n\
+         [state]\nsource = \"udp\"\nbind = \"127.0.0.1:{}\"\n\n\
+         [fc]\nprotocol = \"msp\"\ntransport = \"serial\"\nport = \"{pty}\"\nlink_timeout_ms = 200\n\
+         rates_center_deg_s = {:?}\nrates_max_deg_s = {:?}\nrates_expo = {:?}\n\
+         throttle_min_us = {}\nthrottle_max_us = {}\nthrottle_quadratic = {}\n\n\
+         [failsafe]\nrecover_ms = 100\n",
+        q.mass_kg,
+        4.0 * q.thrust_max_n(),
+        q.gravity_mps2,
+        (1.0 / q.control_dt_s).round(),
+        model.cfg.task.eval_speed_mps,
+        ports.0,
+        cam.width_px,
+        cam.height_px,
+        cam.downsample,
+        cam.bins,
+        ports.1,
+        r.center_deg_s,
+        r.max_deg_s,
+        r.expo,
+        fc.throttle.min_us,
+        fc.throttle.max_us,
+        fc.throttle.quadratic,
+    )
+}
+
+/// The events of a stack: `counts[cell]` events at the cell's first sensor pixel, at the centre of
+/// its temporal bin in the window starting at `t0_us`. Stacking them again gives `counts`.
+pub fn events_of_stack(spec: &EventStackSpec, counts: &[u16], t0_us: u64, out: &mut Vec<Event>) {
+    let (w, c, bins) = (spec.width(), spec.channels(), usize::from(spec.bins));
+    let bin_us = u64::from(spec.window_us) / bins as u64;
+    for (i, &n) in counts.iter().enumerate().filter(|(_, n)| **n > 0) {
+        let (sy, sx, ch) = (i / (w * c), (i / c) % w, i % c);
+        let (positive, bin) = (ch < bins, ch % bins);
+        let e = Event {
+            x: (sx * usize::from(spec.downsample)) as u16,
+            y: (sy * usize::from(spec.downsample)) as u16,
+            t_us: t0_us + bin as u64 * bin_us + bin_us / 2,
+            positive,
+        };
+        out.extend(std::iter::repeat_n(e, usize::from(n)));
+    }
+}
+
+fn state_datagram(t_us: u64, quad: &QuadState<f64>) -> [u8; evpilot_core::wire::STATE_DATAGRAM_LEN] {
+    let (p, v, q, w) = (quad.pos_world_m, quad.vel_world_mps, quad.att_world_body, quad.omega_body_rad_s);
+    StateDatagram {
+        t_us,
+        pos_world_m: [p.x, p.y, p.z].map(|x| x as f32),
+        q_world_body: [q.w, q.x, q.y, q.z].map(|x| x as f32),
+        vel_world_mps: [v.x, v.y, v.z].map(|x| x as f32),
+        omega_body_rad_s: [w.x, w.y, w.z].map(|x| x as f32),
+    }
+    .encode()
+}
+
+fn free_port() -> Result<u16, HilError> {
+    let s = UdpSocket::bind("127.0.0.1:0").map_err(io("finding a free UDP port"))?;
+    Ok(s.local_addr().map_err(io("finding a free UDP port"))?.port())
+}
+
+/// The companion process; killed when dropped.
+struct Companion(Child);
+
+impl Drop for Companion {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The flight controller's end of the PTY.
+struct FcPort {
+    port: TTYPort,
+    fc: SimulatedFc,
+    buf: [u8; 1024],
+    ack: [u8; 16],
+    ack_len: usize,
+}
+
+impl FcPort {
+    /// Reads what the companion wrote, feeds the FC at `now_ms` and acknowledges each new frame;
+    /// returns how many frames arrived.
+    fn pump(&mut self, now_ms: u32) -> Result<u32, HilError> {
+        let before = self.fc.rx_stats().frames;
+        // Timeouts; and EIO ("broken pipe") while the companion has not opened its end yet, or after it
+        // exited — the FC's own signal-loss failsafe handles silence.
+        let n = self.port.read(&mut self.buf).unwrap_or(0);
+        self.fc.receive(&self.buf[..n], now_ms);
+        let frames = self.fc.rx_stats().frames - before;
+        for _ in 0..frames {
+            self.port.write_all(&self.ack[..self.ack_len]).map_err(io("acknowledging MSP"))?;
+        }
+        Ok(frames)
+    }
+}
+
+/// Flies `scenario` with the companion of `setup` in the loop (see the module docs); the camera is
+/// seeded with `camera_seed`.
+pub fn fly_process(
+    model: &EnvModel,
+    scenario: Scenario,
+    camera_seed: u64,
+    setup: &ProcessSetup,
+) -> Result<ProcessRun, HilError> {
+    std::fs::create_dir_all(&setup.work_dir).map_err(io("creating the work directory"))?;
+    let (fc_cfg, _) = default_fc(model);
+    let (master, slave) = TTYPort::pair().map_err(|e| HilError::Process(format!("opening a PTY pair: {e}")))?;
+    let pty = slave.name().ok_or_else(|| HilError::Process("the PTY has no name".into()))?;
+    drop(slave);
+    let ports = (free_port()?, free_port()?);
+    let cfg_path = setup.work_dir.join("companion.toml");
+    std::fs::write(&cfg_path, companion_config(model, &fc_cfg, &setup.state_inputs, ports, &pty))
+        .map_err(io("writing companion.toml"))?;
+    let log = setup.work_dir.join("flight.evlog");
+    let stdout = std::fs::File::create(setup.work_dir.join("companion.out")).map_err(io("companion.out"))?;
+    let stderr = std::fs::File::create(setup.work_dir.join("companion.err")).map_err(io("companion.err"))?;
+    let child = Command::new(&setup.companion)
+        .arg("--config")
+        .arg(&cfg_path)
+        .arg("--blob")
+        .arg(&setup.blob)
+        .arg("--log")
+        .arg(&log)
+        .stdout(Stdio::from(stdout))
+        .stderr(Stdio::from(stderr))
+        .spawn()
+        .map_err(|e| HilError::Process(format!("starting {}: {e}", setup.companion.display())))?;
+    let mut companion = Companion(child);
+
+    let mut port = master;
+    port.set_timeout(Duration::from_millis(1)).map_err(|e| HilError::Process(format!("PTY timeout: {e}")))?;
+    let mut ack = [0u8; 16];
+    let ack_frame =
+        Frame { version: Version::V1, direction: Direction::Response, flags: 0, command: MSP_SET_RAW_RC, payload: &[] };
+    let ack_len = ack_frame.encode(&mut ack).map_err(|e| HilError::Process(format!("MSP ack: {e:?}")))?;
+    let mut fc = FcPort { port, fc: SimulatedFc::new(fc_cfg), buf: [0; 1024], ack, ack_len };
+    let tx = UdpSocket::bind("127.0.0.1:0").map_err(io("binding the harness socket"))?;
+    let (events_to, state_to) = (format!("127.0.0.1:{}", ports.0), format!("127.0.0.1:{}", ports.1));
+
+    let mut env = Env::new(model.clone(), scenario);
+    let forest = &env.state().scenario.forest;
+    let mut cam = EventCamera::new(&model.cfg.camera, model.quad.control_dt_s, forest, env.quad(), camera_seed)?;
+    let spec = cam.spec();
+    let scaling: ActionScaling = model.quad.scaling;
+    let period_us = u64::from(spec.window_us);
+    let mut counts = vec![0u16; spec.len()];
+    let (mut events, mut bytes, mut substeps) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut samples, mut fc_modes, mut round_trip_s) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut late_steps, mut hold_steps, mut released) = (0, 0, false);
+    let start = Instant::now();
+    let mut t_us = 0u64;
+    loop {
+        // The window [t_us, t_us + period) is flown (or, held, passes), then closed by a tick.
+        let now_ms = (t_us / 1000) as u32;
+        events.clear();
+        if released {
+            let out = fc.fc.update(now_ms, env.quad());
+            fc_modes.push(fc.fc.mode());
+            let applied = CtbrCommand {
+                thrust_mps2: out.thrust_mps2 as f32,
+                rate_rad_s: [out.rate_body_rad_s.x, out.rate_body_rad_s.y, out.rate_body_rad_s.z].map(|r| r as f32),
+            };
+            let a = scaling.action(&applied).map_err(|e| HilError::Policy(format!("FC output: {e:?}")))?;
+            let before = *env.quad();
+            substeps.clear();
+            let step = env.step_recording(a, &mut substeps)?;
+            samples.push(Sample::of(env.time_s(), env.quad(), a, step.reward));
+            if step.done.is_some() {
+                break;
+            }
+            cam.step(&before, &substeps, &mut counts)?;
+            events_of_stack(&spec, &counts, t_us, &mut events);
+        }
+        // Held, the first tick is repeated until the companion answers it (it ignores repeats).
+        if released || t_us == 0 {
+            t_us += period_us;
+        }
+        let sent = Instant::now();
+        tx.send_to(&state_datagram(t_us, env.quad()), &state_to).map_err(io("sending state"))?;
+        let records = events.iter().map(|e| EventRecord::Event(*e)).chain(std::iter::once(EventRecord::Tick(t_us)));
+        bytes.clear();
+        for r in records {
+            bytes.extend_from_slice(&encode_event_record(&r));
+            if bytes.len() == RECORDS_PER_DATAGRAM * EVENT_RECORD_LEN {
+                tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
+                bytes.clear();
+            }
+        }
+        if !bytes.is_empty() {
+            tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
+        }
+        // The companion's answer to this tick.
+        let now_ms = (t_us / 1000) as u32;
+        let timeout = if released { ANSWER_TIMEOUT } else { Duration::from_millis(50) };
+        let mut answered = false;
+        while sent.elapsed() < timeout {
+            if fc.pump(now_ms)? > 0 {
+                answered = true;
+                break;
+            }
+        }
+        if !released {
+            released = answered;
+            hold_steps += 1;
+            if start.elapsed() > STARTUP_TIMEOUT {
+                return Err(HilError::Process(format!(
+                    "the companion sent nothing in {STARTUP_TIMEOUT:?}; see {}",
+                    setup.work_dir.join("companion.err").display()
+                )));
+            }
+            if let Ok(Some(status)) = companion.0.try_wait() {
+                return Err(HilError::Process(format!(
+                    "the companion exited ({status}); see {}",
+                    setup.work_dir.join("companion.err").display()
+                )));
+            }
+            continue;
+        }
+        let rt = sent.elapsed();
+        round_trip_s.push(rt.as_secs_f64());
+        if rt.as_micros() as u64 > period_us {
+            late_steps += 1;
+        }
+        if setup.real_time {
+            let due = start + Duration::from_micros(t_us);
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+    }
+    let rx = fc.fc.rx_stats();
+    let stats = env.state().stats;
+    // The companion logs a tick after answering it: let it finish the last record.
+    let logged = flight_log::HEADER_LEN as u64 + u64::from(rx.frames) * flight_log::RECORD_LEN as u64;
+    let wait = Instant::now();
+    while std::fs::metadata(&log).map_or(0, |m| m.len()) < logged && wait.elapsed() < Duration::from_secs(2) {
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    drop(companion);
+    let companion_output = std::fs::read_to_string(setup.work_dir.join("companion.out")).unwrap_or_default();
+    let run = ClosedLoopRun {
+        samples,
+        stats,
+        fc_modes,
+        frames_ok: rx.frames,
+        frames_bad: rx.bad_checksums,
+        policy_step_s: round_trip_s,
+    };
+    Ok(ProcessRun { run, late_steps, hold_steps, log, companion_output })
+}
+
+/// The companion binary beside the running executable (`target/<profile>/`), if it was built.
+pub fn companion_beside_exe() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let dir: &Path = exe.parent()?;
+    // Test binaries live one level down, in `deps/`.
+    [dir.join("evpilot-companion"), dir.parent()?.join("evpilot-companion")].into_iter().find(|p| p.is_file())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use evpilot_core::event_stack::EventStack;
+
+    #[test]
+    fn stacks_survive_the_trip_through_events() {
+        let spec = EventStackSpec { sensor_width: 48, sensor_height: 36, downsample: 3, bins: 2, window_us: 20_000 };
+        let counts: Vec<u16> = (0..spec.len()).map(|i| ((i * 7919) % 5) as u16).collect();
+        let mut events = Vec::new();
+        events_of_stack(&spec, &counts, 40_000, &mut events);
+        let mut again = vec![0u16; spec.len()];
+        let mut stack = EventStack::new(spec, 40_000, &mut again).unwrap();
+        stack.extend(&events);
+        assert_eq!(stack.stats().accepted as usize, events.len());
+        assert_eq!(again, counts);
+    }
+}
