@@ -15,6 +15,7 @@ use evpilot_hil::HilError;
 use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::{EventPolicy, fly_msp_events};
 use evpilot_hil::link::LinkFaults;
+use evpilot_hil::process::{ProcessSetup, fly_process};
 use evpilot_learn::LearnError;
 use evpilot_learn::eval::{self, EvalReport};
 use evpilot_learn::event_pilot::EventPilot;
@@ -42,6 +43,18 @@ pub struct SilArgs {
     /// Output directory; default `runs/<name>/sil-cli/`.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Process-level mode: the real `evpilot-companion` binary flies the blob (events, state and
+    /// lockstep ticks over UDP, MSP over a PTY), one forest at a time at 50 Hz on the wall clock; a
+    /// flight log per forest in the companion's format. Into `<out>/process/`.
+    #[arg(long)]
+    pub process: bool,
+    /// The companion binary (default: `evpilot-companion` beside this executable; build it with
+    /// `cargo build --release -p evpilot-companion`).
+    #[arg(long)]
+    pub companion: Option<PathBuf>,
+    /// Process-level mode without holding 50 Hz (as fast as the companion answers).
+    #[arg(long)]
+    pub no_real_time: bool,
 }
 
 /// Per-step latency of the blob's policy step in the loop, ms.
@@ -100,6 +113,7 @@ fn learn_error(e: HilError) -> LearnError {
         HilError::Sim(e) => LearnError::Sim(e),
         HilError::Events(e) => LearnError::Events(e),
         HilError::Policy(why) => LearnError::Data { path: "<policy>".into(), why },
+        HilError::Process(why) => LearnError::Data { path: "<companion>".into(), why },
     }
 }
 
@@ -198,6 +212,78 @@ pub fn summary_text(s: &SilSummary) -> String {
     t
 }
 
+/// What `evpilot sil --process` measured (`process/summary.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ProcessSummary {
+    /// The blob flown.
+    pub blob: String,
+    /// The companion binary.
+    pub companion: String,
+    /// Whether the harness held 50 Hz on the wall clock.
+    pub real_time: bool,
+    /// The blob flown by the companion process.
+    pub fixed: EvalReport,
+    /// Round trip per step (events, state and tick out → MSP frame back), over all flights.
+    pub round_trip: StepLatency,
+    /// Steps flown.
+    pub steps: usize,
+    /// Steps whose round trip overran the control period.
+    pub late_steps: usize,
+    /// Fraction of steps inside the control period.
+    pub on_time_fraction: f64,
+}
+
+/// Flies the blob at `blob_path` with the companion binary `companion` in the process-level loop on
+/// the 20 test forests, one at a time; reports, plots and flight logs into `out`.
+pub fn sil_process(
+    cfg: &PipelineConfig,
+    blob_path: &Path,
+    checkpoint: &Path,
+    companion: &Path,
+    real_time: bool,
+    out: &Path,
+) -> Result<ProcessSummary> {
+    let model = EnvModel::new(cfg.sim.clone())?;
+    let state = EventPilot::load(checkpoint)?.student().cfg.state;
+    let state_inputs = serde_json::to_value(state)?.as_str().unwrap_or_default().to_owned();
+    let cases = eval::paper_cases();
+    let flights = Mutex::new(Vec::new());
+    let bar = progress_bar(cases.len(), "sil: companion process {bar:30} {pos}/{len} forests [{elapsed}]");
+    let fly = |case: &eval::EvalCase, scenario| {
+        let setup = ProcessSetup {
+            companion: companion.to_path_buf(),
+            blob: blob_path.to_path_buf(),
+            state_inputs: state_inputs.clone(),
+            work_dir: out.join("flights").join(format!("forest-{:02}", case.index)),
+            real_time,
+        };
+        let p = fly_process(&model, scenario, case.seed, &setup).map_err(learn_error)?;
+        let (samples, stats) = (p.run.samples.clone(), p.run.stats);
+        flights.lock().map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?.push(p);
+        Ok((samples, stats))
+    };
+    let label = "Approx IL student, int8 blob in the evpilot-companion process";
+    // One flight at a time: each holds the control rate against the wall clock.
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let fixed = pool.install(|| eval::evaluate_with(&model, label, &cases, &fly, Some(out), &|| bar.inc(1)))?;
+    bar.finish_and_clear();
+    fixed.write(out)?;
+    let flights = flights.into_inner().unwrap_or_default();
+    let round_trips: Vec<f64> = flights.iter().flat_map(|p| p.run.policy_step_s.iter().copied()).collect();
+    let late_steps = flights.iter().map(|p| p.late_steps).sum();
+    let steps = round_trips.len();
+    Ok(ProcessSummary {
+        blob: blob_path.display().to_string(),
+        companion: companion.display().to_string(),
+        real_time,
+        fixed,
+        round_trip: StepLatency::of(round_trips),
+        steps,
+        late_steps,
+        on_time_fraction: if steps == 0 { 0.0 } else { 1.0 - late_steps as f64 / steps as f64 },
+    })
+}
+
 /// Runs `evpilot sil`.
 pub fn run(args: &SilArgs) -> Result<()> {
     let cfg = PipelineConfig::load(&args.config)?;
@@ -208,6 +294,29 @@ pub fn run(args: &SilArgs) -> Result<()> {
         None => crate::export_cmd::default_checkpoint(&run_dir)?,
     };
     let out = args.out.clone().unwrap_or_else(|| run_dir.join("sil-cli"));
+    if args.process {
+        let companion = match &args.companion {
+            Some(p) => p.clone(),
+            None => evpilot_hil::process::companion_beside_exe().context(
+                "no evpilot-companion beside this executable: build it (cargo build --release -p evpilot-companion) \
+                 or pass --companion",
+            )?,
+        };
+        let out = out.join("process");
+        let s = sil_process(&cfg, &blob, &checkpoint, &companion, !args.no_real_time, &out)?;
+        write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
+        print!("{}:\n{}", s.fixed.policy, crate::teacher_cmd::summary_lines(&s.fixed));
+        println!(
+            "round trip (events out → MSP back): median {:.3} ms, p99 {:.3} ms; {} of {} steps inside the period ({:.2} %)",
+            s.round_trip.median_ms,
+            s.round_trip.p99_ms,
+            s.steps - s.late_steps,
+            s.steps,
+            100.0 * s.on_time_fraction
+        );
+        println!("flight logs: {}/flights/forest-*/flight.evlog (evpilot log plot FILE)", out.display());
+        return Ok(());
+    }
     let summary = sil(&cfg, &blob, &checkpoint, &out)?;
     write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
     print!("{}", summary_text(&summary));
