@@ -111,9 +111,10 @@ pub fn companion_config(model: &EnvModel, fc: &FcConfig, state_inputs: &str, por
     )
 }
 
-/// The events of a stack: `counts[cell]` events at the cell's first sensor pixel, at the centre of
-/// its temporal bin in the window starting at `t0_us`. Stacking them again gives `counts`.
-pub fn events_of_stack(spec: &EventStackSpec, counts: &[u16], t0_us: u64, out: &mut Vec<Event>) {
+/// The events of a stack as wire records: `counts[cell]` events at the cell's first sensor pixel, at
+/// the centre of its temporal bin in the window starting at `t0_us`, one record per cell. Stacking
+/// them again gives `counts`.
+pub fn records_of_stack(spec: &EventStackSpec, counts: &[u16], t0_us: u64, out: &mut Vec<EventRecord>) {
     let (w, c, bins) = (spec.width(), spec.channels(), usize::from(spec.bins));
     let bin_us = u64::from(spec.window_us) / bins as u64;
     for (i, &n) in counts.iter().enumerate().filter(|(_, n)| **n > 0) {
@@ -125,7 +126,7 @@ pub fn events_of_stack(spec: &EventStackSpec, counts: &[u16], t0_us: u64, out: &
             t_us: t0_us + bin as u64 * bin_us + bin_us / 2,
             positive,
         };
-        out.extend(std::iter::repeat_n(e, usize::from(n)));
+        out.push(EventRecord::Event(e, n));
     }
 }
 
@@ -257,7 +258,7 @@ pub fn fly_process(
                 break;
             }
             cam.step(&before, &substeps, &mut counts)?;
-            events_of_stack(&spec, &counts, t_us, &mut events);
+            records_of_stack(&spec, &counts, t_us, &mut events);
         }
         // Held, the first tick is repeated until the companion answers it (it ignores repeats).
         if released || t_us == 0 {
@@ -265,10 +266,11 @@ pub fn fly_process(
         }
         let sent = Instant::now();
         tx.send_to(&state_datagram(t_us, env.quad()), &state_to).map_err(io("sending state"))?;
-        let records = events.iter().map(|e| EventRecord::Event(*e)).chain(std::iter::once(EventRecord::Tick(t_us)));
+        let tick = EventRecord::Tick(t_us);
+        let records = events.iter().chain(std::iter::once(&tick));
         bytes.clear();
         for r in records {
-            bytes.extend_from_slice(&encode_event_record(&r));
+            bytes.extend_from_slice(&encode_event_record(r));
             if bytes.len() == RECORDS_PER_DATAGRAM * EVENT_RECORD_LEN {
                 tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
                 bytes.clear();
@@ -354,12 +356,16 @@ mod tests {
     fn stacks_survive_the_trip_through_events() {
         let spec = EventStackSpec { sensor_width: 48, sensor_height: 36, downsample: 3, bins: 2, window_us: 20_000 };
         let counts: Vec<u16> = (0..spec.len()).map(|i| ((i * 7919) % 5) as u16).collect();
-        let mut events = Vec::new();
-        events_of_stack(&spec, &counts, 40_000, &mut events);
+        let mut records = Vec::new();
+        records_of_stack(&spec, &counts, 40_000, &mut records);
+        assert_eq!(records.len(), counts.iter().filter(|&&c| c > 0).count(), "one record per cell");
         let mut again = vec![0u16; spec.len()];
         let mut stack = EventStack::new(spec, 40_000, &mut again).unwrap();
-        stack.extend(&events);
-        assert_eq!(stack.stats().accepted as usize, events.len());
+        for r in &records {
+            let EventRecord::Event(e, n) = *r else { panic!("{r:?}") };
+            (0..n).for_each(|_| stack.push(e.x, e.y, e.t_us, e.positive));
+        }
+        assert_eq!(stack.stats().accepted, counts.iter().map(|&c| u32::from(c)).sum::<u32>());
         assert_eq!(again, counts);
     }
 }

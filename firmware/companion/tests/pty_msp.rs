@@ -20,7 +20,7 @@ use evpilot_companion::vehicle::VehicleState;
 use evpilot_core::blob::crc32;
 use evpilot_core::event_stack::Event;
 use evpilot_core::failsafe::{FailsafeState, Fault, Setpoint};
-use evpilot_core::flight_log::{self, FLAG_LINK_UP, FLAG_STATE_VALID, LogHeader, Protocol, SetpointKind};
+use evpilot_core::flight_log::{self, FLAG_LINK_UP, FLAG_SENT, FLAG_STATE_VALID, LogHeader, Protocol, SetpointKind};
 use evpilot_core::msp::{self, Direction, MSP_SET_RAW_RC, Version};
 use serialport::{SerialPort, TTYPort};
 
@@ -228,5 +228,42 @@ fn the_companion_flies_msp_over_a_pty_and_levels_when_the_state_goes_stale() {
         assert_eq!((r.rc_us[4], r.rc_us[5]), (2000, 2000), "armed, angle mode");
     }
     assert!(records[..stale].iter().rev().take(5).all(|r| r.setpoint == SetpointKind::Policy));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `--dry-run` without a flight controller: the loop runs and logs its commands, none is sent, and
+/// the missing link is no fault.
+#[test]
+fn a_dry_run_logs_commands_without_a_flight_controller() {
+    let dir: PathBuf = std::env::temp_dir().join(format!("evpilot-companion-dry-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    aedat4::write(&dir.join("bar.aedat4"), 48, 36, &sweeping_bar(2_000_000), 10_000).unwrap();
+    let state_port = free_udp_port();
+    let cfg_text = config(&dir, "/dev/evpilot-no-such-port", state_port);
+    std::fs::write(dir.join("companion.toml"), &cfg_text).unwrap();
+    let sender = std::thread::spawn(move || {
+        let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_millis(1200) {
+            let bytes = encode_datagram(start.elapsed().as_micros() as u64, &hover_state(), [1.0, 0.0, 0.0, 0.0]);
+            tx.send_to(&bytes, ("127.0.0.1", state_port)).unwrap();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    });
+    let out = Command::new(env!("CARGO_BIN_EXE_evpilot-companion"))
+        .args(["--config", dir.join("companion.toml").to_str().unwrap(), "--blob", GOLDEN_BLOB])
+        .args(["--duration-s", "1", "--dry-run"])
+        .output()
+        .unwrap();
+    sender.join().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("dry run without a flight-controller link"), "{stderr}");
+    let bytes = std::fs::read(dir.join("flight.evlog")).unwrap();
+    assert_eq!(LogHeader::decode(&bytes).unwrap().protocol, Protocol::None);
+    let records: Vec<_> = flight_log::records(&bytes).map(Result::unwrap).collect();
+    assert!(records.len() >= 30, "{} records", records.len());
+    assert!(records.iter().all(|r| r.flags & FLAG_SENT == 0 && r.flags & FLAG_LINK_UP != 0));
+    assert!(records.iter().any(|r| r.setpoint == SetpointKind::Policy), "the policy flies (on paper)");
     std::fs::remove_dir_all(&dir).unwrap();
 }

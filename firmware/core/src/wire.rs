@@ -2,9 +2,10 @@
 //! (writer). Layout in `docs/formats.md`.
 //!
 //! - **Events:** a datagram holds whole 16-byte records, little-endian
-//!   `t_us: u64, x: u16, y: u16, kind: u8, 3 padding bytes`, where `kind` is 1 for an ON event, 0 for
-//!   OFF, and 2 for a *tick*: "the control window ending at `t_us` is complete" (`x`, `y` unused) —
-//!   a lockstep simulator's clock.
+//!   `t_us: u64, x: u16, y: u16, kind: u8, 1 padding byte, count: u16`, where `kind` is 1 for ON
+//!   events, 0 for OFF, and 2 for a *tick*: "the control window ending at `t_us` is complete" (`x`,
+//!   `y`, `count` unused) — a lockstep simulator's clock. `count` events happened at that pixel and
+//!   time (0 reads as 1: a camera sends one record per event; a simulator may aggregate).
 //! - **State:** a 60-byte datagram, little-endian, evpilot's frames: `t_us: u64`, `pos_world_m: f32×3`,
 //!   `q_world_body: f32×4 (w, x, y, z)`, `vel_world_mps: f32×3`, `omega_body_rad_s: f32×3`.
 
@@ -18,23 +19,24 @@ pub const STATE_DATAGRAM_LEN: usize = 60;
 /// One record of an event datagram.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum EventRecord {
-    /// A camera event.
-    Event(Event),
+    /// `count` (≥ 1) camera events at the same pixel, time and polarity.
+    Event(Event, u16),
     /// The window ending at this time (µs) is complete.
     Tick(u64),
 }
 
 /// The bytes of `record`.
 pub fn encode_event_record(record: &EventRecord) -> [u8; EVENT_RECORD_LEN] {
-    let (t_us, x, y, kind) = match *record {
-        EventRecord::Event(e) => (e.t_us, e.x, e.y, u8::from(e.positive)),
-        EventRecord::Tick(t_us) => (t_us, u16::MAX, u16::MAX, 2),
+    let (t_us, x, y, kind, count) = match *record {
+        EventRecord::Event(e, count) => (e.t_us, e.x, e.y, u8::from(e.positive), count.max(1)),
+        EventRecord::Tick(t_us) => (t_us, u16::MAX, u16::MAX, 2, 0),
     };
     let mut out = [0u8; EVENT_RECORD_LEN];
     out[..8].copy_from_slice(&t_us.to_le_bytes());
     out[8..10].copy_from_slice(&x.to_le_bytes());
     out[10..12].copy_from_slice(&y.to_le_bytes());
     out[12] = kind;
+    out[14..16].copy_from_slice(&count.to_le_bytes());
     out
 }
 
@@ -46,7 +48,10 @@ pub fn decode_event_record(bytes: &[u8]) -> Option<EventRecord> {
     let t_us = u64::from_le_bytes(t);
     let (x, y) = (u16::from_le_bytes([b[8], b[9]]), u16::from_le_bytes([b[10], b[11]]));
     match b[12] {
-        0 | 1 => Some(EventRecord::Event(Event { x, y, t_us, positive: b[12] == 1 })),
+        0 | 1 => {
+            let count = u16::from_le_bytes([b[14], b[15]]).max(1);
+            Some(EventRecord::Event(Event { x, y, t_us, positive: b[12] == 1 }, count))
+        }
         2 => Some(EventRecord::Tick(t_us)),
         _ => None,
     }
@@ -108,10 +113,15 @@ mod tests {
 
     #[test]
     fn records_round_trip_with_a_fixed_layout() {
-        let e = EventRecord::Event(Event { x: 3, y: 513, t_us: 0x0102_0304_0506, positive: true });
+        let e = EventRecord::Event(Event { x: 3, y: 513, t_us: 0x0102_0304_0506, positive: true }, 1);
         let b = encode_event_record(&e);
-        assert_eq!(b, [6, 5, 4, 3, 2, 1, 0, 0, 3, 0, 1, 2, 1, 0, 0, 0]);
+        assert_eq!(b, [6, 5, 4, 3, 2, 1, 0, 0, 3, 0, 1, 2, 1, 0, 1, 0]);
         assert_eq!(decode_event_record(&b), Some(e));
+        let mut one = b;
+        one[14] = 0;
+        assert_eq!(decode_event_record(&one), Some(e), "count 0 reads as one event");
+        let many = EventRecord::Event(Event { x: 3, y: 513, t_us: 9, positive: false }, 300);
+        assert_eq!(decode_event_record(&encode_event_record(&many)), Some(many));
         let t = EventRecord::Tick(20_000);
         assert_eq!(decode_event_record(&encode_event_record(&t)), Some(t));
         let mut bad = b;

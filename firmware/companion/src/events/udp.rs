@@ -13,11 +13,14 @@ use crate::{CompanionError, io_error};
 
 /// Largest datagram read.
 const MAX_DATAGRAM: usize = 65_536;
+/// Receive buffer asked of the kernel (it caps it at `net.core.rmem_max`): a busy period's events
+/// must wait there until the loop reads them.
+const RECEIVE_BUFFER: usize = 8 << 20;
 
 /// Appends the records of `events` to `out`.
 pub fn encode(events: &[Event], out: &mut Vec<u8>) {
     for e in events {
-        out.extend_from_slice(&encode_event_record(&EventRecord::Event(*e)));
+        out.extend_from_slice(&encode_event_record(&EventRecord::Event(*e, 1)));
     }
 }
 
@@ -37,6 +40,9 @@ impl UdpEvents {
     pub fn bind(addr: &str, lockstep: bool) -> Result<Self, CompanionError> {
         let socket = UdpSocket::bind(addr).map_err(io_error(format!("binding the event socket {addr}")))?;
         socket.set_nonblocking(true).map_err(io_error("event socket"))?;
+        let sock = socket2::SockRef::from(&socket);
+        sock.set_recv_buffer_size(RECEIVE_BUFFER).map_err(io_error("sizing the event socket's buffer"))?;
+        tracing::debug!(bytes = sock.recv_buffer_size().unwrap_or(0), "event socket receive buffer");
         let offset_us = lockstep.then_some(0);
         Ok(Self { socket, buf: vec![0; MAX_DATAGRAM], lockstep, offset_us, ticks: VecDeque::new(), malformed: 0 })
     }
@@ -64,9 +70,10 @@ impl EventSource for UdpEvents {
             alive = true;
             for r in self.buf[..n].chunks_exact(EVENT_RECORD_LEN) {
                 match decode_event_record(r) {
-                    Some(EventRecord::Event(e)) => {
+                    Some(EventRecord::Event(e, count)) => {
                         let offset = *self.offset_us.get_or_insert(now_us as i64 - e.t_us as i64);
-                        out.push(Event { t_us: (e.t_us as i64 + offset).max(0) as u64, ..e });
+                        let e = Event { t_us: (e.t_us as i64 + offset).max(0) as u64, ..e };
+                        out.extend(std::iter::repeat_n(e, usize::from(count)));
                     }
                     Some(EventRecord::Tick(t_us)) if self.lockstep => self.ticks.push_back(t_us),
                     Some(EventRecord::Tick(_)) => {}
@@ -121,12 +128,13 @@ mod tests {
         let mut src = UdpEvents::bind("127.0.0.1:0", true).unwrap();
         let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut bytes = Vec::new();
-        encode(&[Event { x: 1, y: 2, t_us: 15_000, positive: false }], &mut bytes);
+        let e = Event { x: 1, y: 2, t_us: 15_000, positive: false };
+        bytes.extend_from_slice(&encode_event_record(&EventRecord::Event(e, 3)));
         bytes.extend_from_slice(&encode_event_record(&EventRecord::Tick(20_000)));
         tx.send_to(&bytes, src.local_addr().unwrap()).unwrap();
         tx.send_to(&[], src.local_addr().unwrap()).unwrap();
         let out = receive(&mut src, 999_999, |_, o| !o.is_empty());
-        assert_eq!(out[0].t_us, 15_000);
+        assert_eq!(out, vec![e; 3], "the sender's clock; a count of 3 is three events");
         assert_eq!((src.take_tick(), src.take_tick()), (Some(20_000), None));
     }
 }
