@@ -1,6 +1,8 @@
 //! The exported student as an [`EventPolicy`]: the fixed-point blob run by `evpilot_core::policy`
 //! exactly as the companion computer runs it, its vector input taken from the simulator's
-//! observation at the indices the student was trained with.
+//! observation at the indices the student was trained with — except the previous action, which is
+//! the blob's own last action, as on the companion (it knows what it commanded, not what the flight
+//! controller made of it); the first step takes the observation's (the hover action).
 
 use evpilot_core::ActionScaling;
 use evpilot_core::blob::Blob;
@@ -14,6 +16,7 @@ pub struct BlobPilot<'a> {
     policy: Policy<'a>,
     events_q: Vec<i8>,
     vector_obs: Vec<usize>,
+    prev_action: Option<[f32; 4]>,
 }
 
 impl<'a> BlobPilot<'a> {
@@ -35,13 +38,14 @@ impl<'a> BlobPilot<'a> {
                 vector_obs.len()
             )));
         }
-        Ok(Self { policy, events_q: vec![0; events], vector_obs })
+        Ok(Self { policy, events_q: vec![0; events], vector_obs, prev_action: None })
     }
 }
 
 impl EventPolicy for BlobPilot<'_> {
     fn reset(&mut self) {
         self.policy.reset();
+        self.prev_action = None;
     }
 
     fn act(&mut self, counts: &[u16], obs: &[f32]) -> Result<[f32; 4], HilError> {
@@ -51,10 +55,12 @@ impl EventPolicy for BlobPilot<'_> {
         for (k, s) in state.iter_mut().enumerate().take(n_state) {
             *s = v(7 + k);
         }
+        let prev = self.prev_action.unwrap_or([v(3), v(4), v(5), v(6)]);
         let (action, _) = self
             .policy
-            .step(counts, &mut self.events_q, [v(0), v(1), v(2)], [v(3), v(4), v(5), v(6)], &state[..n_state])
+            .step(counts, &mut self.events_q, [v(0), v(1), v(2)], prev, &state[..n_state])
             .map_err(|e| HilError::Policy(format!("{e:?}")))?;
+        self.prev_action = Some(action);
         Ok(action)
     }
 }

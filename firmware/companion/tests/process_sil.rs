@@ -49,16 +49,16 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
     assert_eq!(run.frames_bad, 0);
     assert_eq!(run.stats.done, reference.stats.done, "{:?} vs {:?}", run.stats, reference.stats);
     let (a, b) = (run.samples.len(), reference.samples.len());
-    assert!(a.abs_diff(b) <= 2, "{a} vs {b} steps");
-    // Same stacks, same blob, same FC: the same trajectory (f32 state on the wire may flip a rare
-    // rounding of an input, no more).
+    assert_eq!(a, b, "steps");
+    // Same stacks, same blob, same previous-action rule, same FC: the same trajectory (the f32 state
+    // on the wire could flip a rare rounding of an input; it does not here).
     let worst = run
         .samples
         .iter()
         .zip(&reference.samples)
         .map(|(x, y)| x.pos_world_m.iter().zip(&y.pos_world_m).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max))
         .fold(0.0, f64::max);
-    assert!(worst < 0.05, "trajectories {worst} m apart");
+    assert!(worst < 1e-6, "trajectories {worst} m apart");
 
     // The companion's flight log: one record per tick, the policy flying.
     let log = std::fs::read(&p.log).unwrap();

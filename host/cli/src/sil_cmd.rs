@@ -95,16 +95,30 @@ pub struct SilSummary {
     pub float_wall_s: f64,
 }
 
-/// The float student as an event policy.
-struct FloatPilot(EventPilot);
+/// The float student as an event policy; like the blob (`BlobPilot`), it reads its own last action as
+/// the previous action, as the companion does.
+struct FloatPilot {
+    pilot: EventPilot,
+    prev_action: Option<[f32; 4]>,
+    obs: Vec<f32>,
+}
 
 impl EventPolicy for FloatPilot {
     fn reset(&mut self) {
-        self.0.reset();
+        self.pilot.reset();
+        self.prev_action = None;
     }
 
     fn act(&mut self, counts: &[u16], obs: &[f32]) -> Result<[f32; 4], HilError> {
-        Ok(self.0.act(counts, obs))
+        use evpilot_sim::observation::PREV_ACTION;
+        self.obs.clear();
+        self.obs.extend_from_slice(obs);
+        if let (Some(a), Some(dst)) = (self.prev_action, self.obs.get_mut(PREV_ACTION..PREV_ACTION + 4)) {
+            dst.copy_from_slice(&a);
+        }
+        let a = self.pilot.act(counts, &self.obs);
+        self.prev_action = Some(a);
+        Ok(a)
     }
 }
 
@@ -160,7 +174,7 @@ pub fn sil(cfg: &PipelineConfig, blob_path: &Path, checkpoint: &Path, out: &Path
     let bar = progress_bar(cases.len(), "sil: float via MSP {bar:30} {pos}/{len} forests [{elapsed}]");
     let t0 = std::time::Instant::now();
     let fly_float = |case: &eval::EvalCase, scenario| {
-        let mut pilot = FloatPilot(EventPilot::load(checkpoint)?);
+        let mut pilot = FloatPilot { pilot: EventPilot::load(checkpoint)?, prev_action: None, obs: Vec::new() };
         let run = fly_msp_events(&model, scenario, LinkFaults::default(), case.seed, case.seed, &mut pilot)
             .map_err(learn_error)?;
         Ok((run.samples, run.stats))
