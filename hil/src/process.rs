@@ -19,7 +19,6 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use evpilot_core::event_stack::{Event, EventStackSpec};
-use evpilot_core::flight_log;
 use evpilot_core::msp::{Direction, Frame, MSP_SET_RAW_RC, Version};
 use evpilot_core::wire::{EVENT_RECORD_LEN, EventRecord, StateDatagram, encode_event_record};
 use evpilot_core::{ActionScaling, CtbrCommand};
@@ -37,6 +36,8 @@ use crate::fc::{FcConfig, SimulatedFc};
 const RECORDS_PER_DATAGRAM: usize = 4000;
 /// How long the companion may take to send its first frame.
 const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+/// How long the companion may take to exit after the end of the stream (then it is killed).
+const EXIT_TIMEOUT: Duration = Duration::from_secs(5);
 /// How long the harness waits for the answer to a tick before flying on without it.
 const ANSWER_TIMEOUT: Duration = Duration::from_millis(500);
 
@@ -66,7 +67,7 @@ pub struct ProcessRun {
     pub hold_steps: usize,
     /// The companion's flight log.
     pub log: PathBuf,
-    /// What the companion printed on exit (its timing summary), if it exited by itself.
+    /// What the companion printed on exit (its timing summary).
     pub companion_output: String,
 }
 
@@ -320,10 +321,10 @@ pub fn fly_process(
     }
     let rx = fc.fc.rx_stats();
     let stats = env.state().stats;
-    // The companion logs a tick after answering it: let it finish the last record.
-    let logged = flight_log::HEADER_LEN as u64 + u64::from(rx.frames) * flight_log::RECORD_LEN as u64;
+    // End the stream: the companion finishes its last record, prints its summary and exits.
+    tx.send_to(&encode_event_record(&EventRecord::End), &events_to).map_err(io("ending the stream"))?;
     let wait = Instant::now();
-    while std::fs::metadata(&log).map_or(0, |m| m.len()) < logged && wait.elapsed() < Duration::from_secs(2) {
+    while companion.0.try_wait().map_err(io("waiting for the companion"))?.is_none() && wait.elapsed() < EXIT_TIMEOUT {
         std::thread::sleep(Duration::from_millis(2));
     }
     drop(companion);

@@ -406,6 +406,10 @@ fn run_lockstep(
     while !stop.load(Ordering::Relaxed) && duration.is_none_or(|d| start.elapsed() < d) {
         companion.window.poll(companion.io.events.as_mut(), now_us)?;
         let Some(tick_us) = companion.io.events.take_tick() else {
+            if companion.io.events.ended() {
+                tracing::info!(steps = summary.steps, "the simulator ended the stream: done");
+                break;
+            }
             let timeout = if summary.steps == 0 { FIRST_TICK_TIMEOUT } else { NEXT_TICK_TIMEOUT };
             if last_tick.elapsed() > timeout {
                 tracing::info!(steps = summary.steps, "no lockstep tick for {timeout:?}: done");

@@ -70,5 +70,11 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
         "fresh lockstep inputs never trip the failsafe"
     );
     assert!(records.iter().skip(1).all(|r| r.events > 0 || r.step < 2));
+    // The end of the stream lets it print its summary and exit by itself.
+    assert!(
+        p.companion_output.contains(&format!("{} periods, 0 deadline misses", records.len())),
+        "{}",
+        p.companion_output
+    );
     std::fs::remove_dir_all(&work_dir).unwrap();
 }

@@ -4,7 +4,8 @@
 //! - **Events:** a datagram holds whole 16-byte records, little-endian
 //!   `t_us: u64, x: u16, y: u16, kind: u8, 1 padding byte, count: u16`, where `kind` is 1 for ON
 //!   events, 0 for OFF, and 2 for a *tick*: "the control window ending at `t_us` is complete" (`x`,
-//!   `y`, `count` unused) — a lockstep simulator's clock. `count` events happened at that pixel and
+//!   `y`, `count` unused) — a lockstep simulator's clock — and 3 for *end*: the stream is over (the
+//!   simulator's flight ended). `count` events happened at that pixel and
 //!   time (0 reads as 1: a camera sends one record per event; a simulator may aggregate).
 //! - **State:** a 60-byte datagram, little-endian, evpilot's frames: `t_us: u64`, `pos_world_m: f32×3`,
 //!   `q_world_body: f32×4 (w, x, y, z)`, `vel_world_mps: f32×3`, `omega_body_rad_s: f32×3`.
@@ -23,6 +24,8 @@ pub enum EventRecord {
     Event(Event, u16),
     /// The window ending at this time (µs) is complete.
     Tick(u64),
+    /// The stream is over.
+    End,
 }
 
 /// The bytes of `record`.
@@ -30,6 +33,7 @@ pub fn encode_event_record(record: &EventRecord) -> [u8; EVENT_RECORD_LEN] {
     let (t_us, x, y, kind, count) = match *record {
         EventRecord::Event(e, count) => (e.t_us, e.x, e.y, u8::from(e.positive), count.max(1)),
         EventRecord::Tick(t_us) => (t_us, u16::MAX, u16::MAX, 2, 0),
+        EventRecord::End => (0, u16::MAX, u16::MAX, 3, 0),
     };
     let mut out = [0u8; EVENT_RECORD_LEN];
     out[..8].copy_from_slice(&t_us.to_le_bytes());
@@ -53,6 +57,7 @@ pub fn decode_event_record(bytes: &[u8]) -> Option<EventRecord> {
             Some(EventRecord::Event(Event { x, y, t_us, positive: b[12] == 1 }, count))
         }
         2 => Some(EventRecord::Tick(t_us)),
+        3 => Some(EventRecord::End),
         _ => None,
     }
 }
@@ -122,8 +127,9 @@ mod tests {
         assert_eq!(decode_event_record(&one), Some(e), "count 0 reads as one event");
         let many = EventRecord::Event(Event { x: 3, y: 513, t_us: 9, positive: false }, 300);
         assert_eq!(decode_event_record(&encode_event_record(&many)), Some(many));
-        let t = EventRecord::Tick(20_000);
-        assert_eq!(decode_event_record(&encode_event_record(&t)), Some(t));
+        for r in [EventRecord::Tick(20_000), EventRecord::End] {
+            assert_eq!(decode_event_record(&encode_event_record(&r)), Some(r));
+        }
         let mut bad = b;
         bad[12] = 7;
         assert_eq!(decode_event_record(&bad), None);

@@ -20,6 +20,11 @@ pub trait EventSource {
     fn take_tick(&mut self) -> Option<u64> {
         None
     }
+
+    /// Whether the sender said the stream is over.
+    fn ended(&self) -> bool {
+        false
+    }
 }
 
 /// Events waiting to be stacked, and the stack of the last period.

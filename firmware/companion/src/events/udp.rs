@@ -31,6 +31,7 @@ pub struct UdpEvents {
     lockstep: bool,
     offset_us: Option<i64>,
     ticks: VecDeque<u64>,
+    ended: bool,
     /// Datagrams whose length was not a multiple of the record length, or with unknown records.
     pub malformed: u64,
 }
@@ -44,7 +45,15 @@ impl UdpEvents {
         sock.set_recv_buffer_size(RECEIVE_BUFFER).map_err(io_error("sizing the event socket's buffer"))?;
         tracing::debug!(bytes = sock.recv_buffer_size().unwrap_or(0), "event socket receive buffer");
         let offset_us = lockstep.then_some(0);
-        Ok(Self { socket, buf: vec![0; MAX_DATAGRAM], lockstep, offset_us, ticks: VecDeque::new(), malformed: 0 })
+        Ok(Self {
+            socket,
+            buf: vec![0; MAX_DATAGRAM],
+            lockstep,
+            offset_us,
+            ticks: VecDeque::new(),
+            ended: false,
+            malformed: 0,
+        })
     }
 
     /// The bound address.
@@ -77,6 +86,7 @@ impl EventSource for UdpEvents {
                     }
                     Some(EventRecord::Tick(t_us)) if self.lockstep => self.ticks.push_back(t_us),
                     Some(EventRecord::Tick(_)) => {}
+                    Some(EventRecord::End) => self.ended = true,
                     None => self.malformed += 1,
                 }
             }
@@ -85,6 +95,10 @@ impl EventSource for UdpEvents {
 
     fn take_tick(&mut self) -> Option<u64> {
         self.ticks.pop_front()
+    }
+
+    fn ended(&self) -> bool {
+        self.ended
     }
 }
 
@@ -133,8 +147,10 @@ mod tests {
         bytes.extend_from_slice(&encode_event_record(&EventRecord::Tick(20_000)));
         tx.send_to(&bytes, src.local_addr().unwrap()).unwrap();
         tx.send_to(&[], src.local_addr().unwrap()).unwrap();
-        let out = receive(&mut src, 999_999, |_, o| !o.is_empty());
+        tx.send_to(&encode_event_record(&EventRecord::End), src.local_addr().unwrap()).unwrap();
+        let out = receive(&mut src, 999_999, |s, o| !o.is_empty() && s.ended());
         assert_eq!(out, vec![e; 3], "the sender's clock; a count of 3 is three events");
         assert_eq!((src.take_tick(), src.take_tick()), (Some(20_000), None));
+        assert!(src.ended());
     }
 }
