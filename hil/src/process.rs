@@ -20,12 +20,14 @@ use std::time::{Duration, Instant};
 
 use evpilot_core::event_stack::{Event, EventStackSpec};
 use evpilot_core::msp::{Direction, Frame, MSP_SET_RAW_RC, Version};
-use evpilot_core::wire::{EVENT_RECORD_LEN, EventRecord, StateDatagram, encode_event_record};
+use evpilot_core::wire::{EventRecord, StateDatagram, encode_event_record};
 use evpilot_core::{ActionScaling, CtbrCommand};
 use evpilot_sim::dynamics::QuadState;
 use evpilot_sim::events::camera_rig::EventCamera;
 use evpilot_sim::trajectory::Sample;
 use evpilot_sim::{Env, EnvModel, Scenario};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serialport::{SerialPort, TTYPort};
 
 use crate::HilError;
@@ -38,8 +40,11 @@ const RECORDS_PER_DATAGRAM: usize = 4000;
 const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
 /// How long the companion may take to exit after the end of the stream (then it is killed).
 const EXIT_TIMEOUT: Duration = Duration::from_secs(5);
-/// How long the harness waits for the answer to a tick before flying on without it.
+/// In real time, how long the harness waits for the answer to a tick before flying on without it.
 const ANSWER_TIMEOUT: Duration = Duration::from_millis(500);
+/// Without real time, the longest wait for an answer before the loop fails (lockstep never flies on
+/// without one, so a loaded machine changes nothing but the wall time).
+const LOCKSTEP_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// What the process-level loop runs and where it writes.
 #[derive(Clone, Debug)]
@@ -54,6 +59,24 @@ pub struct ProcessSetup {
     pub work_dir: PathBuf,
     /// Hold the control rate on the wall clock (else step as fast as the companion answers).
     pub real_time: bool,
+    /// Faults to inject.
+    pub faults: ProcessFaults,
+}
+
+/// Seeded faults of the process-level loop, from the first step flown on (times since then, ms).
+/// The lockstep ticks themselves are never lost: they are the simulator's clock, not a sensor.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ProcessFaults {
+    /// Probability that an event datagram is lost.
+    pub drop_events_prob: f64,
+    /// From then on the camera delivers nothing (frozen).
+    pub freeze_camera_at_ms: Option<u32>,
+    /// From then on no state is sent.
+    pub stop_state_at_ms: Option<u32>,
+    /// From then on the serial link is cut both ways (nothing read, nothing acknowledged).
+    pub cut_link_at_ms: Option<u32>,
+    /// Seed of the random faults.
+    pub seed: u64,
 }
 
 /// Result of one process-level flight.
@@ -237,6 +260,11 @@ pub fn fly_process(
     let (mut events, mut bytes, mut substeps) = (Vec::new(), Vec::new(), Vec::new());
     let (mut samples, mut fc_modes, mut round_trip_s) = (Vec::new(), Vec::new(), Vec::new());
     let (mut late_steps, mut hold_steps, mut released) = (0, 0, false);
+    let faults = setup.faults;
+    let mut rng = ChaCha8Rng::seed_from_u64(faults.seed);
+    // Time flown, ms, for the faults' schedule.
+    let flown_ms = |samples: &Vec<Sample>| (samples.len() as u64 * period_us / 1000) as u32;
+    let after = |at: Option<u32>, now: u32| at.is_some_and(|t| now >= t);
     let start = Instant::now();
     let mut t_us = 0u64;
     loop {
@@ -266,25 +294,38 @@ pub fn fly_process(
             t_us += period_us;
         }
         let sent = Instant::now();
-        tx.send_to(&state_datagram(t_us, env.quad()), &state_to).map_err(io("sending state"))?;
-        let tick = EventRecord::Tick(t_us);
-        let records = events.iter().chain(std::iter::once(&tick));
-        bytes.clear();
-        for r in records {
-            bytes.extend_from_slice(&encode_event_record(r));
-            if bytes.len() == RECORDS_PER_DATAGRAM * EVENT_RECORD_LEN {
-                tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
+        let flown = flown_ms(&samples);
+        if !after(faults.stop_state_at_ms, flown) {
+            tx.send_to(&state_datagram(t_us, env.quad()), &state_to).map_err(io("sending state"))?;
+        }
+        if !after(faults.freeze_camera_at_ms, flown) {
+            // The camera's datagrams (an empty one when nothing moved), each maybe lost.
+            for chunk in events.chunks(RECORDS_PER_DATAGRAM).chain(events.is_empty().then_some(&[][..])) {
                 bytes.clear();
+                chunk.iter().for_each(|r| bytes.extend_from_slice(&encode_event_record(r)));
+                if released && faults.drop_events_prob > 0.0 && rng.random_bool(faults.drop_events_prob) {
+                    continue;
+                }
+                tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
             }
         }
-        if !bytes.is_empty() {
-            tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
-        }
+        tx.send_to(&encode_event_record(&EventRecord::Tick(t_us)), &events_to).map_err(io("sending the tick"))?;
         // The companion's answer to this tick.
         let now_ms = (t_us / 1000) as u32;
-        let timeout = if released { ANSWER_TIMEOUT } else { Duration::from_millis(50) };
+        let timeout = match (released, setup.real_time) {
+            (false, _) => Duration::from_millis(50),
+            (true, true) => ANSWER_TIMEOUT,
+            (true, false) => LOCKSTEP_TIMEOUT,
+        };
         let mut answered = false;
+        let cut = after(faults.cut_link_at_ms, flown);
         while sent.elapsed() < timeout {
+            if cut {
+                // Nothing gets through; the companion's writes pile up unread.
+                std::thread::sleep(Duration::from_micros(200));
+                answered = true;
+                break;
+            }
             if fc.pump(now_ms)? > 0 {
                 answered = true;
                 break;
@@ -306,6 +347,12 @@ pub fn fly_process(
                 )));
             }
             continue;
+        }
+        if !answered && !setup.real_time {
+            return Err(HilError::Process(format!(
+                "the companion did not answer the tick at {t_us} µs in {LOCKSTEP_TIMEOUT:?}; see {}",
+                setup.work_dir.join("companion.err").display()
+            )));
         }
         let rt = sent.elapsed();
         round_trip_s.push(rt.as_secs_f64());

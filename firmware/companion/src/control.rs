@@ -424,7 +424,7 @@ fn run_lockstep(
         }
         last_tick = Instant::now();
         now_us = tick_us;
-        companion.window.mark_alive(tick_us);
+        companion.window.date_deliveries(tick_us);
         summary.add(&companion.step(tick_us, 0)?);
     }
     Ok(summary)

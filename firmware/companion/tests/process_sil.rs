@@ -4,25 +4,118 @@
 //! blob, camera seed and flight controller, which never leaves the process.
 
 use evpilot_core::blob::Blob;
-use evpilot_core::flight_log::{self, SetpointKind};
+use evpilot_core::failsafe::Fault;
+use evpilot_core::flight_log::{self, LogRecord, SetpointKind};
 use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::fly_msp_events;
+use evpilot_hil::fc::FcMode;
 use evpilot_hil::link::LinkFaults;
-use evpilot_hil::process::{ProcessSetup, fly_process};
+use evpilot_hil::process::{ProcessFaults, ProcessRun, ProcessSetup, fly_process};
+use evpilot_sim::forest::Forest;
 use evpilot_sim::observation::{CMD_BODY, HEIGHT, OMEGA_BODY, PREV_ACTION};
-use evpilot_sim::{EnvModel, SimConfig, testset};
+use evpilot_sim::{DoneReason, EnvModel, Scenario, SimConfig, testset};
 
 const GOLDEN_BLOB: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../core/tests/golden/tiny-student.evb");
 
-#[test]
-fn the_companion_in_the_loop_flies_the_in_process_flight() {
-    // The golden student reads 12×16×4 stacks: a 48×36 camera downsampled by 3, two bins.
+/// The golden student reads 12×16×4 stacks: a 48×36 camera downsampled by 3, two bins.
+fn golden_model() -> EnvModel {
     let mut cfg = SimConfig::default();
     cfg.camera.width_px = 48;
     cfg.camera.height_px = 36;
     cfg.camera.downsample = 3;
     cfg.camera.bins = 2;
-    let model = EnvModel::new(cfg).unwrap();
+    EnvModel::new(cfg).unwrap()
+}
+
+fn fly_with(model: &EnvModel, name: &str, faults: ProcessFaults) -> (ProcessRun, Vec<LogRecord>) {
+    let work_dir = std::env::temp_dir().join(format!("evpilot-process-{name}-{}", std::process::id()));
+    let setup = ProcessSetup {
+        companion: env!("CARGO_BIN_EXE_evpilot-companion").into(),
+        blob: GOLDEN_BLOB.into(),
+        state_inputs: "full".into(),
+        work_dir: work_dir.clone(),
+        real_time: false,
+        faults,
+    };
+    // The middle of an empty box: the random golden student has room to misbehave before the fault.
+    let scenario = Scenario {
+        forest: Forest::from_trees(&model.cfg.world, Vec::new()),
+        start_pos_world_m: [50.0, 50.0, 3.0],
+        command_world_mps: [5.0, 0.0, 0.0],
+    };
+    let p = fly_process(model, scenario, 7, &setup).unwrap();
+    let records = flight_log::records(&std::fs::read(&p.log).unwrap()).map(Result::unwrap).collect();
+    std::fs::remove_dir_all(&work_dir).unwrap();
+    (p, records)
+}
+
+/// Stale events, stale state: the companion's failsafe takes over in the period the input's age
+/// passes 60 ms, and the vehicle, levelled, comes down inside the box (no tree, wall or ceiling).
+#[test]
+fn a_frozen_camera_or_stale_state_engages_the_companions_failsafe_in_time() {
+    let model = golden_model();
+    let cases = [
+        ("frozen", ProcessFaults { freeze_camera_at_ms: Some(100), ..ProcessFaults::default() }, Fault::StaleEvents),
+        ("nostate", ProcessFaults { stop_state_at_ms: Some(100), ..ProcessFaults::default() }, Fault::StaleState),
+    ];
+    for (name, faults, fault) in cases {
+        let (p, records) = fly_with(&model, name, faults);
+        let age = |r: &LogRecord| if fault == Fault::StaleEvents { r.events_age_ms } else { r.state_age_ms };
+        let first =
+            records.iter().position(|r| r.fault == Some(fault)).unwrap_or_else(|| panic!("{name}: no {fault:?}"));
+        assert!(records[..first].iter().all(|r| r.setpoint == SetpointKind::Policy), "{name}");
+        assert!(
+            age(&records[first]) > 60 && age(&records[first]) <= 80,
+            "{name}: engaged at age {}",
+            age(&records[first])
+        );
+        assert!(records[first - 1].fault.is_none() && age(&records[first - 1]) <= 60, "{name}: not one period late");
+        // Level at hover thrust, descend after 1 s, disarm after 5 more; the policy never flies again.
+        let kinds: Vec<_> = records[first..].iter().map(|r| r.setpoint).collect();
+        assert!(kinds.iter().all(|&k| k != SetpointKind::Policy), "{name}");
+        assert!(kinds.windows(2).all(|w| w[0] == w[1] || (w[0], w[1]) == (SetpointKind::Level, SetpointKind::Disarm)));
+        let done = p.run.stats.done;
+        assert!(matches!(done, Some(DoneReason::Ground | DoneReason::TimeLimit)), "{name}: {done:?}");
+        assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc), "{name}: the FC link stays up");
+    }
+}
+
+/// A cut serial link: the flight controller's own signal-loss failsafe levels within a period of its
+/// 150 ms, disarms 1.5 s later, and the vehicle falls inside the box.
+#[test]
+fn a_cut_link_engages_the_flight_controllers_failsafe_in_time() {
+    let model = golden_model();
+    let (p, _) = fly_with(&model, "cut", ProcessFaults { cut_link_at_ms: Some(100), ..ProcessFaults::default() });
+    let modes = &p.run.fc_modes;
+    let stage1 = modes.iter().position(|&m| m == FcMode::FailsafeStage1).expect("stage 1") as u32 * 20;
+    assert!((100 + 150 - 20..=100 + 150 + 20).contains(&stage1), "stage 1 at {stage1} ms");
+    // Stage 1 descends at 90 % of hover thrust; the ground may come before the 1.5 s of stage 2.
+    if let Some(k) = modes.iter().position(|&m| m == FcMode::FailsafeStage2) {
+        let stage2 = k as u32 * 20;
+        assert!((stage1 + 1500..=stage1 + 1520).contains(&stage2), "stage 2 at {stage2} ms");
+    }
+    assert_eq!(p.run.stats.done, Some(DoneReason::Ground), "{:?}", p.run.stats);
+}
+
+/// One event datagram in ten lost: isolated empty windows never trip the failsafe.
+#[test]
+fn dropped_event_datagrams_are_harmless() {
+    let model = golden_model();
+    let (p, records) =
+        fly_with(&model, "drop", ProcessFaults { drop_events_prob: 0.1, seed: 3, ..ProcessFaults::default() });
+    assert!(records.iter().any(|r| r.events == 0 && r.step > 1), "some windows lost their events");
+    let failsafe: Vec<_> = records
+        .iter()
+        .filter(|r| r.setpoint != SetpointKind::Policy)
+        .map(|r| (r.step, r.fault, r.events_age_ms))
+        .collect();
+    assert!(failsafe.is_empty(), "no failsafe: {failsafe:?}");
+    assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc));
+}
+
+#[test]
+fn the_companion_in_the_loop_flies_the_in_process_flight() {
+    let model = golden_model();
     let t = testset::test_forests()[0];
     let camera_seed = 7;
 
@@ -43,6 +136,7 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
         state_inputs: "full".into(),
         work_dir: work_dir.clone(),
         real_time: false,
+        faults: ProcessFaults::default(),
     };
     let p = fly_process(&model, testset::scenario(&model, &t), camera_seed, &setup).unwrap();
     let run = &p.run;

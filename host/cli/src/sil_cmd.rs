@@ -15,7 +15,7 @@ use evpilot_hil::HilError;
 use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::{EventPolicy, fly_msp_events};
 use evpilot_hil::link::LinkFaults;
-use evpilot_hil::process::{ProcessSetup, fly_process};
+use evpilot_hil::process::{ProcessFaults, ProcessSetup, fly_process};
 use evpilot_learn::LearnError;
 use evpilot_learn::eval::{self, EvalReport};
 use evpilot_learn::event_pilot::EventPilot;
@@ -270,6 +270,7 @@ pub fn sil_process(
             state_inputs: state_inputs.clone(),
             work_dir: out.join("flights").join(format!("forest-{:02}", case.index)),
             real_time,
+            faults: ProcessFaults::default(),
         };
         let p = fly_process(&model, scenario, case.seed, &setup).map_err(learn_error)?;
         let (samples, stats) = (p.run.samples.clone(), p.run.stats);

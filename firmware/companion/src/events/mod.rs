@@ -33,25 +33,36 @@ pub struct EventWindow {
     pending: Vec<Event>,
     counts: Vec<u16>,
     last_arrival_us: Option<u64>,
+    delivered: bool,
 }
 
 impl EventWindow {
     /// An empty window for stacks of `spec`.
     pub fn new(spec: EventStackSpec) -> Self {
-        Self { spec, pending: Vec::with_capacity(1 << 16), counts: vec![0; spec.len()], last_arrival_us: None }
+        Self {
+            spec,
+            pending: Vec::with_capacity(1 << 16),
+            counts: vec![0; spec.len()],
+            last_arrival_us: None,
+            delivered: false,
+        }
     }
 
     /// Polls `source` at `now_us`.
     pub fn poll(&mut self, source: &mut dyn EventSource, now_us: u64) -> Result<(), CompanionError> {
         if source.poll(now_us, &mut self.pending)? {
             self.last_arrival_us = Some(now_us);
+            self.delivered = true;
         }
         Ok(())
     }
 
-    /// Records that the source delivered at `now_us` (a lockstep tick is a delivery).
-    pub fn mark_alive(&mut self, now_us: u64) {
-        self.last_arrival_us = Some(now_us);
+    /// In lockstep: dates the deliveries since the last tick at the tick `now_us` (they belong to the
+    /// window it closes).
+    pub fn date_deliveries(&mut self, now_us: u64) {
+        if std::mem::take(&mut self.delivered) {
+            self.last_arrival_us = Some(now_us);
+        }
     }
 
     /// When the source last delivered, µs.

@@ -1,6 +1,7 @@
 //! Events over UDP in `evpilot_core::wire`'s records. With a wall clock, the sender's timestamps are
 //! shifted so that the first event received happens at its arrival; in lockstep they are the
-//! companion's clock, and tick records say when each control window is complete.
+//! companion's clock, and tick records say when each control window is complete. A datagram with
+//! events, or an empty one, is the camera delivering; a datagram of ticks only is not.
 
 use std::collections::VecDeque;
 use std::net::UdpSocket;
@@ -75,11 +76,13 @@ impl EventSource for UdpEvents {
                 self.malformed += 1;
                 continue;
             }
-            // A datagram, even an empty one, shows the camera is alive.
-            alive = true;
+            // A datagram with events, or an empty one, shows the camera is alive; a tick alone is the
+            // simulator's clock, not the camera.
+            let mut camera = n == 0;
             for r in self.buf[..n].chunks_exact(EVENT_RECORD_LEN) {
                 match decode_event_record(r) {
                     Some(EventRecord::Event(e, count)) => {
+                        camera = true;
                         let offset = *self.offset_us.get_or_insert(now_us as i64 - e.t_us as i64);
                         let e = Event { t_us: (e.t_us as i64 + offset).max(0) as u64, ..e };
                         out.extend(std::iter::repeat_n(e, usize::from(count)));
@@ -90,6 +93,7 @@ impl EventSource for UdpEvents {
                     None => self.malformed += 1,
                 }
             }
+            alive |= camera;
         }
     }
 
