@@ -1,16 +1,18 @@
 //! The in-process closed loop: simulator → policy → CTBR → Betaflight RC channels → `MSP_SET_RAW_RC`
 //! bytes → faulty link → simulated flight controller → the simulator's motors, one control period at a
-//! time. The policy is a state policy ([`fly_msp`], e.g. the scripted controller) or an event policy
+//! time; or over MAVLink ([`fly_mavlink`]: `SET_ATTITUDE_TARGET` to the PX4-style FC of
+//! [`crate::mav_fc`]). The policy is a state policy ([`fly_msp`], e.g. the scripted controller) or an event policy
 //! ([`fly_msp_events`]: the event camera renders every step just flown, as on the aircraft, and the
 //! policy sees that step's event stack — the fixed-point blob of [`crate::blob_pilot`], or a float
 //! student).
 
 use std::time::Instant;
 
-use evpilot_core::CtbrCommand;
+use evpilot_core::mav::{MAX_FRAME_LEN, MavEndpoint, MavStats};
 use evpilot_core::msp::{self, Version};
 use evpilot_core::rc::{ActualRates, RcMapper, ThrottleMap};
-use evpilot_sim::dynamics::QuadState;
+use evpilot_core::{ActionScaling, CtbrCommand};
+use evpilot_sim::dynamics::{Ctbr, QuadState};
 use evpilot_sim::events::camera_rig::EventCamera;
 use evpilot_sim::trajectory::Sample;
 use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario, SimError};
@@ -18,6 +20,7 @@ use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario, SimError};
 use crate::HilError;
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::link::{Link, LinkFaults};
+use crate::mav_fc::{MavFcConfig, MavFcMode, SimulatedMavFc};
 
 /// Flight-controller and mapper settings matching the simulated platform: linear ACTUAL rates at
 /// 670 °/s, thrust linear in throttle up to the platform's maximum, Betaflight's 150 ms signal loss
@@ -62,6 +65,15 @@ pub struct ClosedLoopRun {
     pub policy_step_s: Vec<f64>,
 }
 
+/// The normalised action a flight controller's CTBR output amounts to.
+fn applied_action(scaling: &ActionScaling, out: &Ctbr<f64>) -> Result<[f32; 4], SimError> {
+    let applied = CtbrCommand {
+        thrust_mps2: out.thrust_mps2 as f32,
+        rate_rad_s: [out.rate_body_rad_s.x as f32, out.rate_body_rad_s.y as f32, out.rate_body_rad_s.z as f32],
+    };
+    scaling.action(&applied).map_err(|source| SimError::NonFiniteAction { env: 0, source })
+}
+
 /// The companion-to-FC side of one flight: action → CTBR → RC µs → MSP frame → link → simulated FC.
 struct MspChain {
     fc: SimulatedFc,
@@ -104,11 +116,7 @@ impl MspChain {
         self.fc.receive(&self.arrived, now_ms);
         let out = self.fc.update(now_ms, quad);
         self.fc_modes.push(self.fc.mode());
-        let applied = CtbrCommand {
-            thrust_mps2: out.thrust_mps2 as f32,
-            rate_rad_s: [out.rate_body_rad_s.x as f32, out.rate_body_rad_s.y as f32, out.rate_body_rad_s.z as f32],
-        };
-        scaling.action(&applied).map_err(|source| SimError::NonFiniteAction { env: 0, source })
+        applied_action(scaling, &out)
     }
 
     fn finish(self, samples: Vec<Sample>, stats: EpisodeStats, policy_step_s: Vec<f64>) -> ClosedLoopRun {
@@ -124,15 +132,38 @@ impl MspChain {
     }
 }
 
-/// Flies `scenario` with `policy` through MSP, the link and the simulated FC.
-pub fn fly_msp(
+/// The companion-to-FC side of a flight in one protocol: action in, the action the FC's output
+/// amounts to out.
+trait Chain {
+    /// Sends `action` at control step `k`; returns the normalised action the FC applies.
+    fn apply(
+        &mut self,
+        model: &EnvModel,
+        k: u32,
+        action: [f32; 4],
+        quad: &QuadState<f64>,
+    ) -> Result<[f32; 4], SimError>;
+}
+
+impl Chain for MspChain {
+    fn apply(
+        &mut self,
+        model: &EnvModel,
+        k: u32,
+        action: [f32; 4],
+        quad: &QuadState<f64>,
+    ) -> Result<[f32; 4], SimError> {
+        MspChain::apply(self, model, k, action, quad)
+    }
+}
+
+/// Flies `scenario` with the state policy `policy` through `chain`.
+fn fly_chain(
+    chain: &mut dyn Chain,
     model: &EnvModel,
     scenario: Scenario,
-    faults: LinkFaults,
-    seed: u64,
     policy: &mut dyn Policy,
-) -> Result<ClosedLoopRun, SimError> {
-    let mut chain = MspChain::new(model, faults, seed);
+) -> Result<(Vec<Sample>, EpisodeStats), SimError> {
     let mut env = Env::new(model.clone(), scenario);
     policy.reset();
     let mut samples = Vec::new();
@@ -145,7 +176,105 @@ pub fn fly_msp(
             break;
         }
     }
-    Ok(chain.finish(samples, env.state().stats, Vec::new()))
+    Ok((samples, env.state().stats))
+}
+
+/// Flies `scenario` with `policy` through MSP, the link and the simulated FC.
+pub fn fly_msp(
+    model: &EnvModel,
+    scenario: Scenario,
+    faults: LinkFaults,
+    seed: u64,
+    policy: &mut dyn Policy,
+) -> Result<ClosedLoopRun, SimError> {
+    let mut chain = MspChain::new(model, faults, seed);
+    let (samples, stats) = fly_chain(&mut chain, model, scenario, policy)?;
+    Ok(chain.finish(samples, stats, Vec::new()))
+}
+
+/// Settings of the simulated MAVLink FC matching the platform: thrust normalised by the maximum
+/// collective thrust (as `evpilot_core::mav` sends it), PX4's 1 s offboard loss, landing at 90 % of
+/// hover thrust.
+pub fn default_mav_fc(model: &EnvModel) -> MavFcConfig {
+    let q = &model.quad;
+    MavFcConfig {
+        companion_system: 1,
+        thrust_max_mps2: f64::from(q.scaling.thrust_mean_mps2 + q.scaling.thrust_half_range_mps2),
+        offboard_loss_ms: 1000,
+        land_thrust_mps2: 0.9 * q.gravity_mps2,
+        level_gain_per_s: 6.0,
+    }
+}
+
+/// Result of a flight through MAVLink.
+#[derive(Clone, Debug)]
+pub struct MavRun {
+    /// One sample per control step.
+    pub samples: Vec<Sample>,
+    /// Episode statistics.
+    pub stats: EpisodeStats,
+    /// Flight-controller mode after each step.
+    pub modes: Vec<MavFcMode>,
+    /// Frames the flight controller decoded, and dropped.
+    pub rx: MavStats,
+}
+
+/// The companion-to-FC side over MAVLink: action → CTBR → `SET_ATTITUDE_TARGET` (+ a 1 Hz
+/// heartbeat) → link → simulated MAVLink FC.
+struct MavChain {
+    fc: SimulatedMavFc,
+    link: Link,
+    endpoint: MavEndpoint,
+    frame: [u8; MAX_FRAME_LEN],
+    arrived: Vec<u8>,
+    dt_ms: u32,
+    modes: Vec<MavFcMode>,
+}
+
+impl Chain for MavChain {
+    fn apply(
+        &mut self,
+        model: &EnvModel,
+        k: u32,
+        action: [f32; 4],
+        quad: &QuadState<f64>,
+    ) -> Result<[f32; 4], SimError> {
+        let now_ms = k * self.dt_ms;
+        let scaling = &model.quad.scaling;
+        let cmd = scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
+        self.arrived.clear();
+        if now_ms % 1000 < self.dt_ms {
+            let n = self.endpoint.heartbeat(&mut self.frame).unwrap_or(0);
+            self.link.transmit(&self.frame[..n], now_ms, &mut self.arrived);
+        }
+        let n = self.endpoint.set_attitude_target(now_ms, &cmd, scaling, &mut self.frame).unwrap_or(0);
+        self.link.transmit(&self.frame[..n], now_ms, &mut self.arrived);
+        self.fc.receive(&self.arrived, now_ms);
+        let out = self.fc.update(now_ms, quad);
+        self.modes.push(self.fc.mode());
+        applied_action(scaling, &out)
+    }
+}
+
+/// Flies `scenario` with `policy` through MAVLink, the link and the simulated MAVLink FC.
+pub fn fly_mavlink(
+    model: &EnvModel,
+    scenario: Scenario,
+    faults: LinkFaults,
+    seed: u64,
+    policy: &mut dyn Policy,
+) -> Result<MavRun, SimError> {
+    let mut chain = MavChain {
+        fc: SimulatedMavFc::new(default_mav_fc(model)),
+        link: Link::new(faults, seed),
+        endpoint: MavEndpoint::new(1, 191, 1, 1),
+        frame: [0u8; MAX_FRAME_LEN],
+        arrived: Vec::new(),
+        dt_ms: (model.quad.control_dt_s * 1000.0).round() as u32,
+        modes: Vec::new(),
+    };
+    let (samples, stats) = fly_chain(&mut chain, model, scenario, policy)?;
+    Ok(MavRun { samples, stats, modes: chain.modes, rx: chain.fc.rx_stats() })
 }
 
 /// A policy that flies on events: each control step it sees the event stack of the step just flown
@@ -247,6 +376,59 @@ mod tests {
         assert!(tilt < 10.0, "tilt {tilt}° one second into stage 1");
         // Disarmed, it falls to the ground inside the box (no wall, tree or ceiling).
         assert_eq!(run.stats.done, Some(DoneReason::Ground), "{:?}", run.stats);
+    }
+
+    #[test]
+    fn mavlink_in_the_loop_flies_like_the_direct_controller() {
+        let m = model();
+        let t = testset::test_forests()[0];
+        let mut direct = Env::new(m.clone(), testset::scenario(&m, &t));
+        let ctl = HoverAndGo::default();
+        direct.fly(&mut ctl.clone()).unwrap();
+        let run = fly_mavlink(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, &mut ctl.clone()).unwrap();
+        assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
+        // f32 rates and thrust on the wire: the flight is the direct one, step for step.
+        assert_eq!(run.stats.steps, direct.state().stats.steps);
+        assert_eq!(run.rx.dropped, 0);
+        assert!(run.modes.iter().all(|&m| m == MavFcMode::Offboard));
+    }
+
+    #[test]
+    fn lost_mavlink_setpoints_make_the_fc_land_inside_the_box() {
+        let m = model();
+        let t = testset::test_forests()[0];
+        let faults = LinkFaults { cut_at_ms: Some(2000), ..LinkFaults::default() };
+        let run = fly_mavlink(&m, testset::scenario(&m, &t), faults, 2, &mut HoverAndGo::default()).unwrap();
+        let land = run.modes.iter().position(|&m| m == MavFcMode::Land).unwrap() as u32 * 20;
+        // The last setpoint arrived just before the cut; PX4's 1 s offboard loss, within a period.
+        assert!((2000 + 1000 - 20..=2000 + 1000 + 20).contains(&land), "land at {land} ms");
+        assert!(run.modes[land as usize / 20..].iter().all(|&m| m == MavFcMode::Land), "latched");
+        assert_eq!(run.stats.done, Some(DoneReason::Ground), "{:?}", run.stats);
+    }
+
+    /// The companion failsafe's MAVLink setpoints: a level attitude levels the vehicle, a disarm
+    /// command cuts the motors.
+    #[test]
+    fn level_and_disarm_setpoints_reach_the_mavlink_fc() {
+        use evpilot_core::failsafe::Setpoint;
+        use evpilot_sim::math::Quat;
+        let m = model();
+        let mut fc = SimulatedMavFc::new(default_mav_fc(&m));
+        let mut ep = MavEndpoint::new(1, 191, 1, 1);
+        let mut frame = [0u8; MAX_FRAME_LEN];
+        let mut quad = m.quad.hover_state([50.0, 50.0, 3.0], 0.0);
+        quad.att_world_body = Quat::new(0.95, 0.3, 0.1, 0.0).normalized();
+        let n = ep.setpoint(0, &Setpoint::Level { thrust_mps2: 9.81 }, 0.0, &m.quad.scaling, &mut frame).unwrap();
+        fc.receive(&frame[..n], 0);
+        let out = fc.update(0, &quad);
+        assert_eq!(fc.mode(), MavFcMode::Offboard);
+        assert!((out.thrust_mps2 - 9.81).abs() < 1e-4, "{}", out.thrust_mps2);
+        // Rolled right (+x), pitched: the level rates turn it back (negative roll rate).
+        assert!(out.rate_body_rad_s.x < -0.5, "{:?}", out.rate_body_rad_s);
+        let n = ep.setpoint(20, &Setpoint::Disarm, 0.0, &m.quad.scaling, &mut frame).unwrap();
+        fc.receive(&frame[..n], 20);
+        let out = fc.update(20, &quad);
+        assert_eq!((fc.mode(), out.thrust_mps2), (MavFcMode::Disarmed, 0.0));
     }
 
     #[test]

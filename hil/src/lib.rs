@@ -8,6 +8,7 @@ pub mod blob_pilot;
 pub mod closed_loop;
 pub mod fc;
 pub mod link;
+pub mod mav_fc;
 pub mod process;
 
 use thiserror::Error;
