@@ -63,6 +63,7 @@ pub struct SimulatedMavFc {
     last_setpoint_ms: Option<u32>,
     disarm: bool,
     mode: MavFcMode,
+    commands: u32,
 }
 
 impl SimulatedMavFc {
@@ -75,7 +76,13 @@ impl SimulatedMavFc {
             last_setpoint_ms: None,
             disarm: false,
             mode: MavFcMode::WaitingForSetpoints,
+            commands: 0,
         }
+    }
+
+    /// Setpoints and commands received so far (heartbeats and other messages not counted).
+    pub fn commands_received(&self) -> u32 {
+        self.commands
     }
 
     /// Current mode.
@@ -108,8 +115,12 @@ impl SimulatedMavFc {
                     };
                     self.setpoint = Some(sp);
                     self.last_setpoint_ms = Some(now_ms);
+                    self.commands += 1;
                 }
-                MavMessage::COMMAND_LONG(c) if c.command as u32 == ARM_DISARM && c.param1 == 0.0 => self.disarm = true,
+                MavMessage::COMMAND_LONG(c) if c.command as u32 == ARM_DISARM && c.param1 == 0.0 => {
+                    self.disarm = true;
+                    self.commands += 1;
+                }
                 _ => {}
             }
         }

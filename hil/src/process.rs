@@ -1,8 +1,9 @@
 //! The process-level closed loop: the real `evpilot-companion` binary flies the simulator. The
-//! harness is its world — it renders the event camera and sends each step's events, the vehicle
-//! state and a lockstep tick over UDP (`evpilot_core::wire`), and plays the flight controller on the
-//! other end of a pseudo-terminal: it decodes the companion's MSP, acknowledges every frame as
-//! Betaflight does, and drives the simulator through [`SimulatedFc`].
+//! harness is its world — it renders the event camera and sends each step's events and a lockstep
+//! tick over UDP (`evpilot_core::wire`), and plays the flight controller on the other end of a
+//! pseudo-terminal: Betaflight over MSP ([`SimulatedFc`]; it acknowledges every frame, and the state
+//! goes over UDP) or PX4 over MAVLink ([`SimulatedMavFc`]; it streams `ATTITUDE` and
+//! `LOCAL_POSITION_NED` as the state).
 //!
 //! Lockstep: the companion steps on each tick, on the stack of the window the tick closes, so it sees
 //! exactly the stacks of the in-process loop ([`crate::closed_loop::fly_msp_events`]); its command
@@ -19,11 +20,13 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use evpilot_core::event_stack::{Event, EventStackSpec};
+use evpilot_core::mav::{MAX_FRAME_LEN, MavEndpoint, MavMessage};
 use evpilot_core::msp::{Direction, Frame, MSP_SET_RAW_RC, Version};
 use evpilot_core::wire::{EventRecord, StateDatagram, encode_event_record};
 use evpilot_core::{ActionScaling, CtbrCommand};
-use evpilot_sim::dynamics::QuadState;
+use evpilot_sim::dynamics::{Ctbr, QuadState};
 use evpilot_sim::events::camera_rig::EventCamera;
+use evpilot_sim::math::Vec3;
 use evpilot_sim::trajectory::Sample;
 use evpilot_sim::{Env, EnvModel, Scenario};
 use rand::{Rng, SeedableRng};
@@ -31,8 +34,12 @@ use rand_chacha::ChaCha8Rng;
 use serialport::{SerialPort, TTYPort};
 
 use crate::HilError;
-use crate::closed_loop::{ClosedLoopRun, default_fc};
-use crate::fc::{FcConfig, SimulatedFc};
+use crate::closed_loop::{ClosedLoopRun, default_fc, default_mav_fc};
+use crate::fc::{FcConfig, FcMode, SimulatedFc};
+use crate::mav_fc::{MavFcMode, SimulatedMavFc};
+use mavlink::dialects::common::{
+    ATTITUDE_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavModeFlag, MavState, MavType,
+};
 
 /// Records per event datagram (under the 65,507-byte UDP limit).
 const RECORDS_PER_DATAGRAM: usize = 4000;
@@ -61,6 +68,18 @@ pub struct ProcessSetup {
     pub real_time: bool,
     /// Faults to inject.
     pub faults: ProcessFaults,
+    /// The protocol to the flight controller (MAVLink: the FC also streams the state).
+    pub protocol: FcProtocol,
+}
+
+/// The flight controller the companion talks to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FcProtocol {
+    /// Betaflight-style over MSP; the harness sends the state over UDP.
+    #[default]
+    Msp,
+    /// PX4-style over MAVLink; the FC streams `ATTITUDE` and `LOCAL_POSITION_NED`.
+    Mavlink,
 }
 
 /// Seeded faults of the process-level loop, from the first step flown on (times since then, ms).
@@ -82,8 +101,11 @@ pub struct ProcessFaults {
 /// Result of one process-level flight.
 #[derive(Debug)]
 pub struct ProcessRun {
-    /// The flight; `policy_step_s` holds each step's round trip (tick sent → frame received), s.
+    /// The flight; `policy_step_s` holds each step's round trip (tick sent → frame received), s;
+    /// `fc_modes` the MSP FC's modes (empty over MAVLink).
     pub run: ClosedLoopRun,
+    /// The MAVLink FC's mode after each step (empty over MSP).
+    pub mav_modes: Vec<MavFcMode>,
     /// Steps whose round trip overran the control period.
     pub late_steps: usize,
     /// Ticks before the companion's first frame (the vehicle held in place).
@@ -99,19 +121,31 @@ fn io(what: &str) -> impl FnOnce(std::io::Error) -> HilError + '_ {
 }
 
 /// The `companion.toml` the harness runs the companion with: the platform and FC settings of
-/// `model` and [`default_fc`], lockstep UDP inputs, MSP on `pty`.
-pub fn companion_config(model: &EnvModel, fc: &FcConfig, state_inputs: &str, ports: (u16, u16), pty: &str) -> String {
+/// `model` and [`default_fc`], lockstep UDP events, and MSP (state over UDP) or MAVLink (state from
+/// the FC) on `pty`.
+pub fn companion_config(
+    model: &EnvModel,
+    fc: &FcConfig,
+    protocol: FcProtocol,
+    state_inputs: &str,
+    ports: (u16, u16),
+    pty: &str,
+) -> String {
     let q = &model.quad;
     let cam = &model.cfg.camera;
     let [rx, ry, rz] = q.scaling.rate_max_rad_s;
     let r = &fc.rates;
+    let (state, protocol) = match protocol {
+        FcProtocol::Msp => (format!("source = \"udp\"\nbind = \"127.0.0.1:{}\"", ports.1), "msp"),
+        FcProtocol::Mavlink => ("source = \"mavlink\"".to_owned(), "mavlink"),
+    };
     format!(
         "[platform]\nmass_kg = {}\nthrust_max_total_n = {}\nrate_max_rad_s = [{rx}, {ry}, {rz}]\ngravity_mps2 = {}\n\n\
          [model]\nstate_inputs = \"{state_inputs}\"\n\n\
          [control]\nrate_hz = {}\ncommand_world_mps = [{}, 0.0, 0.0]\nclock = \"lockstep\"\n\n\
          [events]\nsource = \"udp\"\nbind = \"127.0.0.1:{}\"\nsensor_width = {}\nsensor_height = {}\ndownsample = {}\nbins = {}\n\n\
-         [state]\nsource = \"udp\"\nbind = \"127.0.0.1:{}\"\n\n\
-         [fc]\nprotocol = \"msp\"\ntransport = \"serial\"\nport = \"{pty}\"\nlink_timeout_ms = 200\n\
+         [state]\n{state}\n\n\
+         [fc]\nprotocol = \"{protocol}\"\ntransport = \"serial\"\nport = \"{pty}\"\nlink_timeout_ms = 200\n\
          rates_center_deg_s = {:?}\nrates_max_deg_s = {:?}\nrates_expo = {:?}\n\
          throttle_min_us = {}\nthrottle_max_us = {}\nthrottle_quadratic = {}\n\n\
          [failsafe]\nrecover_ms = 100\n",
@@ -125,7 +159,6 @@ pub fn companion_config(model: &EnvModel, fc: &FcConfig, state_inputs: &str, por
         cam.height_px,
         cam.downsample,
         cam.bins,
-        ports.1,
         r.center_deg_s,
         r.max_deg_s,
         r.expo,
@@ -181,30 +214,132 @@ impl Drop for Companion {
     }
 }
 
-/// The flight controller's end of the PTY.
+/// The flight controller's end of the PTY: Betaflight over MSP, or PX4 over MAVLink.
+enum FcSide {
+    /// Acknowledges every `SET_RAW_RC`.
+    Msp { fc: SimulatedFc, ack: [u8; 16], ack_len: usize },
+    /// Streams its state (`ATTITUDE`, `LOCAL_POSITION_NED`) every step and a 1 Hz heartbeat.
+    Mavlink { fc: Box<SimulatedMavFc>, endpoint: MavEndpoint, frame: [u8; MAX_FRAME_LEN], next_heartbeat_ms: u32 },
+}
+
 struct FcPort {
     port: TTYPort,
-    fc: SimulatedFc,
+    side: FcSide,
     buf: [u8; 1024],
-    ack: [u8; 16],
-    ack_len: usize,
 }
 
 impl FcPort {
-    /// Reads what the companion wrote, feeds the FC at `now_ms` and acknowledges each new frame;
-    /// returns how many frames arrived.
+    /// Reads what the companion wrote and feeds the FC at `now_ms` (acknowledging MSP frames);
+    /// returns how many commands arrived.
     fn pump(&mut self, now_ms: u32) -> Result<u32, HilError> {
-        let before = self.fc.rx_stats().frames;
         // Timeouts; and EIO ("broken pipe") while the companion has not opened its end yet, or after it
         // exited — the FC's own signal-loss failsafe handles silence.
         let n = self.port.read(&mut self.buf).unwrap_or(0);
-        self.fc.receive(&self.buf[..n], now_ms);
-        let frames = self.fc.rx_stats().frames - before;
-        for _ in 0..frames {
-            self.port.write_all(&self.ack[..self.ack_len]).map_err(io("acknowledging MSP"))?;
+        match &mut self.side {
+            FcSide::Msp { fc, ack, ack_len } => {
+                let before = fc.rx_stats().frames;
+                fc.receive(&self.buf[..n], now_ms);
+                let frames = fc.rx_stats().frames - before;
+                for _ in 0..frames {
+                    self.port.write_all(&ack[..*ack_len]).map_err(io("acknowledging MSP"))?;
+                }
+                Ok(frames)
+            }
+            FcSide::Mavlink { fc, .. } => {
+                let before = fc.commands_received();
+                fc.receive(&self.buf[..n], now_ms);
+                Ok(fc.commands_received() - before)
+            }
         }
-        Ok(frames)
     }
+
+    /// The FC's output at `now_ms`; `modes` gets its mode.
+    fn update(&mut self, now_ms: u32, quad: &QuadState<f64>, modes: &mut FcModes) -> Ctbr<f64> {
+        match &mut self.side {
+            FcSide::Msp { fc, .. } => {
+                let out = fc.update(now_ms, quad);
+                modes.msp.push(fc.mode());
+                out
+            }
+            FcSide::Mavlink { fc, .. } => {
+                let out = fc.update(now_ms, quad);
+                modes.mavlink.push(fc.mode());
+                out
+            }
+        }
+    }
+
+    /// MAVLink: the vehicle's state as the FC streams it (and its heartbeat once a second), at `now_ms`.
+    fn send_state(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Result<(), HilError> {
+        let FcSide::Mavlink { endpoint, frame, next_heartbeat_ms, .. } = &mut self.side else { return Ok(()) };
+        let mut messages = vec![attitude_ned(now_ms, quad), local_position_ned(now_ms, quad)];
+        if now_ms >= *next_heartbeat_ms {
+            *next_heartbeat_ms = now_ms + 1000;
+            messages.push(px4_heartbeat());
+        }
+        for m in &messages {
+            let n = endpoint.write(m, frame).map_err(|e| HilError::Process(format!("MAVLink: {e}")))?;
+            // The companion may not have opened its end yet: then this state is lost, as on a cold wire.
+            let _ = self.port.write_all(&frame[..n]);
+        }
+        Ok(())
+    }
+
+    /// Frames decoded and dropped.
+    fn rx(&self) -> (u32, u32) {
+        match &self.side {
+            FcSide::Msp { fc, .. } => (fc.rx_stats().frames, fc.rx_stats().bad_checksums),
+            FcSide::Mavlink { fc, .. } => (fc.rx_stats().frames, fc.rx_stats().dropped),
+        }
+    }
+}
+
+/// Flight-controller modes after each step, of the protocol flown.
+#[derive(Clone, Debug, Default)]
+pub struct FcModes {
+    /// The MSP (Betaflight-style) FC's.
+    pub msp: Vec<FcMode>,
+    /// The MAVLink (PX4-style) FC's.
+    pub mavlink: Vec<MavFcMode>,
+}
+
+/// `F = diag(1, −1, −1)`: world ↔ NED, FLU ↔ FRD.
+fn flip(v: Vec3<f64>) -> [f32; 3] {
+    [v.x as f32, -v.y as f32, -v.z as f32]
+}
+
+/// `ATTITUDE` of `quad` (NED roll, pitch, yaw of the FRD body; FRD rates).
+fn attitude_ned(now_ms: u32, quad: &QuadState<f64>) -> MavMessage {
+    let r = quad.att_world_body.to_rotation_matrix();
+    // F R F: entries (i, j) change sign when exactly one of i, j is 0.
+    let s = |i: usize, j: usize| if (i == 0) != (j == 0) { -r[i][j] } else { r[i][j] };
+    let [wx, wy, wz] = flip(quad.omega_body_rad_s);
+    MavMessage::ATTITUDE(ATTITUDE_DATA {
+        time_boot_ms: now_ms,
+        roll: s(2, 1).atan2(s(2, 2)) as f32,
+        pitch: (-s(2, 0)).clamp(-1.0, 1.0).asin() as f32,
+        yaw: s(1, 0).atan2(s(0, 0)) as f32,
+        rollspeed: wx,
+        pitchspeed: wy,
+        yawspeed: wz,
+    })
+}
+
+/// `LOCAL_POSITION_NED` of `quad`.
+fn local_position_ned(now_ms: u32, quad: &QuadState<f64>) -> MavMessage {
+    let ([x, y, z], [vx, vy, vz]) = (flip(quad.pos_world_m), flip(quad.vel_world_mps));
+    MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { time_boot_ms: now_ms, x, y, z, vx, vy, vz })
+}
+
+fn px4_heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
 }
 
 /// Flies `scenario` with the companion of `setup` in the loop (see the module docs); the camera is
@@ -222,7 +357,7 @@ pub fn fly_process(
     drop(slave);
     let ports = (free_port()?, free_port()?);
     let cfg_path = setup.work_dir.join("companion.toml");
-    std::fs::write(&cfg_path, companion_config(model, &fc_cfg, &setup.state_inputs, ports, &pty))
+    std::fs::write(&cfg_path, companion_config(model, &fc_cfg, setup.protocol, &setup.state_inputs, ports, &pty))
         .map_err(io("writing companion.toml"))?;
     let log = setup.work_dir.join("flight.evlog");
     let stdout = std::fs::File::create(setup.work_dir.join("companion.out")).map_err(io("companion.out"))?;
@@ -242,11 +377,27 @@ pub fn fly_process(
 
     let mut port = master;
     port.set_timeout(Duration::from_millis(1)).map_err(|e| HilError::Process(format!("PTY timeout: {e}")))?;
-    let mut ack = [0u8; 16];
-    let ack_frame =
-        Frame { version: Version::V1, direction: Direction::Response, flags: 0, command: MSP_SET_RAW_RC, payload: &[] };
-    let ack_len = ack_frame.encode(&mut ack).map_err(|e| HilError::Process(format!("MSP ack: {e:?}")))?;
-    let mut fc = FcPort { port, fc: SimulatedFc::new(fc_cfg), buf: [0; 1024], ack, ack_len };
+    let side = match setup.protocol {
+        FcProtocol::Msp => {
+            let mut ack = [0u8; 16];
+            let ack_frame = Frame {
+                version: Version::V1,
+                direction: Direction::Response,
+                flags: 0,
+                command: MSP_SET_RAW_RC,
+                payload: &[],
+            };
+            let ack_len = ack_frame.encode(&mut ack).map_err(|e| HilError::Process(format!("MSP ack: {e:?}")))?;
+            FcSide::Msp { fc: SimulatedFc::new(fc_cfg), ack, ack_len }
+        }
+        FcProtocol::Mavlink => FcSide::Mavlink {
+            fc: Box::new(SimulatedMavFc::new(default_mav_fc(model))),
+            endpoint: MavEndpoint::new(1, 1, 1, 191),
+            frame: [0; MAX_FRAME_LEN],
+            next_heartbeat_ms: 0,
+        },
+    };
+    let mut fc = FcPort { port, side, buf: [0; 1024] };
     let tx = UdpSocket::bind("127.0.0.1:0").map_err(io("binding the harness socket"))?;
     let (events_to, state_to) = (format!("127.0.0.1:{}", ports.0), format!("127.0.0.1:{}", ports.1));
 
@@ -258,7 +409,7 @@ pub fn fly_process(
     let period_us = u64::from(spec.window_us);
     let mut counts = vec![0u16; spec.len()];
     let (mut events, mut bytes, mut substeps) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut samples, mut fc_modes, mut round_trip_s) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut samples, mut modes, mut round_trip_s) = (Vec::new(), FcModes::default(), Vec::new());
     let (mut late_steps, mut hold_steps, mut released) = (0, 0, false);
     let faults = setup.faults;
     let mut rng = ChaCha8Rng::seed_from_u64(faults.seed);
@@ -272,8 +423,7 @@ pub fn fly_process(
         let now_ms = (t_us / 1000) as u32;
         events.clear();
         if released {
-            let out = fc.fc.update(now_ms, env.quad());
-            fc_modes.push(fc.fc.mode());
+            let out = fc.update(now_ms, env.quad(), &mut modes);
             let applied = CtbrCommand {
                 thrust_mps2: out.thrust_mps2 as f32,
                 rate_rad_s: [out.rate_body_rad_s.x, out.rate_body_rad_s.y, out.rate_body_rad_s.z].map(|r| r as f32),
@@ -296,7 +446,15 @@ pub fn fly_process(
         let sent = Instant::now();
         let flown = flown_ms(&samples);
         if !after(faults.stop_state_at_ms, flown) {
-            tx.send_to(&state_datagram(t_us, env.quad()), &state_to).map_err(io("sending state"))?;
+            match setup.protocol {
+                FcProtocol::Msp => {
+                    tx.send_to(&state_datagram(t_us, env.quad()), &state_to).map_err(io("sending state"))?;
+                }
+                FcProtocol::Mavlink if !after(faults.cut_link_at_ms, flown) => {
+                    fc.send_state((t_us / 1000) as u32, env.quad())?
+                }
+                FcProtocol::Mavlink => {}
+            }
         }
         if !after(faults.freeze_camera_at_ms, flown) {
             // The camera's datagrams (an empty one when nothing moved), each maybe lost.
@@ -366,7 +524,7 @@ pub fn fly_process(
             }
         }
     }
-    let rx = fc.fc.rx_stats();
+    let (frames_ok, frames_bad) = fc.rx();
     let stats = env.state().stats;
     // End the stream: the companion finishes its last record, prints its summary and exits.
     tx.send_to(&encode_event_record(&EventRecord::End), &events_to).map_err(io("ending the stream"))?;
@@ -376,15 +534,8 @@ pub fn fly_process(
     }
     drop(companion);
     let companion_output = std::fs::read_to_string(setup.work_dir.join("companion.out")).unwrap_or_default();
-    let run = ClosedLoopRun {
-        samples,
-        stats,
-        fc_modes,
-        frames_ok: rx.frames,
-        frames_bad: rx.bad_checksums,
-        policy_step_s: round_trip_s,
-    };
-    Ok(ProcessRun { run, late_steps, hold_steps, log, companion_output })
+    let run = ClosedLoopRun { samples, stats, fc_modes: modes.msp, frames_ok, frames_bad, policy_step_s: round_trip_s };
+    Ok(ProcessRun { run, mav_modes: modes.mavlink, late_steps, hold_steps, log, companion_output })
 }
 
 /// The companion binary beside the running executable (`target/<profile>/`), if it was built.

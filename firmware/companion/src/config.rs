@@ -230,7 +230,7 @@ pub struct FcConfig {
     /// `udp`: the flight controller's address.
     pub remote: Option<String>,
     /// No reply from the flight controller for this long is a lost link, ms (MSP: the `SET_RAW_RC`
-    /// acknowledgements; MAVLink: its `HEARTBEAT`s).
+    /// acknowledgements; MAVLink: any frame of its, heartbeats and state streams).
     #[serde(default = "link_timeout")]
     pub link_timeout_ms: u32,
     /// MSP: protocol version, 1 or 2.

@@ -152,7 +152,7 @@ impl<'a> Companion<'a> {
         self.io.log.path()
     }
 
-    /// Reads everything the flight controller sent: MSP replies and MAVLink heartbeats prove the link,
+    /// Reads everything the flight controller sent: MSP replies and MAVLink frames prove the link,
     /// MAVLink state messages update the state.
     fn receive_fc(&mut self, now_us: u64) -> Result<(), CompanionError> {
         let Some(link) = self.io.link.as_mut() else { return Ok(()) };
@@ -175,9 +175,10 @@ impl<'a> Companion<'a> {
                         if rx.system_id != u32::from(self.cfg.fc.target_system) {
                             continue;
                         }
-                        if let mav::MavMessage::HEARTBEAT(_) = rx.message {
-                            self.last_fc_rx_us = now_us;
-                        } else if let Some(u) = mav::StateUpdate::from_message(&rx.message) {
+                        // Any frame of the flight controller's (its 1 Hz heartbeat, its state
+                        // streams) proves the link.
+                        self.last_fc_rx_us = now_us;
+                        if let Some(u) = mav::StateUpdate::from_message(&rx.message) {
                             self.tracker.apply_mavlink(&u, now_us);
                         }
                     }

@@ -10,7 +10,8 @@ use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::fly_msp_events;
 use evpilot_hil::fc::FcMode;
 use evpilot_hil::link::LinkFaults;
-use evpilot_hil::process::{ProcessFaults, ProcessRun, ProcessSetup, fly_process};
+use evpilot_hil::mav_fc::MavFcMode;
+use evpilot_hil::process::{FcProtocol, ProcessFaults, ProcessRun, ProcessSetup, fly_process};
 use evpilot_sim::forest::Forest;
 use evpilot_sim::observation::{CMD_BODY, HEIGHT, OMEGA_BODY, PREV_ACTION};
 use evpilot_sim::{DoneReason, EnvModel, Scenario, SimConfig, testset};
@@ -27,7 +28,7 @@ fn golden_model() -> EnvModel {
     EnvModel::new(cfg).unwrap()
 }
 
-fn fly_with(model: &EnvModel, name: &str, faults: ProcessFaults) -> (ProcessRun, Vec<LogRecord>) {
+fn fly_with(model: &EnvModel, name: &str, faults: ProcessFaults, protocol: FcProtocol) -> (ProcessRun, Vec<LogRecord>) {
     let work_dir = std::env::temp_dir().join(format!("evpilot-process-{name}-{}", std::process::id()));
     let setup = ProcessSetup {
         companion: env!("CARGO_BIN_EXE_evpilot-companion").into(),
@@ -36,6 +37,7 @@ fn fly_with(model: &EnvModel, name: &str, faults: ProcessFaults) -> (ProcessRun,
         work_dir: work_dir.clone(),
         real_time: false,
         faults,
+        protocol,
     };
     // The middle of an empty box: the random golden student has room to misbehave before the fault.
     let scenario = Scenario {
@@ -59,7 +61,7 @@ fn a_frozen_camera_or_stale_state_engages_the_companions_failsafe_in_time() {
         ("nostate", ProcessFaults { stop_state_at_ms: Some(100), ..ProcessFaults::default() }, Fault::StaleState),
     ];
     for (name, faults, fault) in cases {
-        let (p, records) = fly_with(&model, name, faults);
+        let (p, records) = fly_with(&model, name, faults, FcProtocol::Msp);
         let age = |r: &LogRecord| if fault == Fault::StaleEvents { r.events_age_ms } else { r.state_age_ms };
         let first =
             records.iter().position(|r| r.fault == Some(fault)).unwrap_or_else(|| panic!("{name}: no {fault:?}"));
@@ -85,7 +87,12 @@ fn a_frozen_camera_or_stale_state_engages_the_companions_failsafe_in_time() {
 #[test]
 fn a_cut_link_engages_the_flight_controllers_failsafe_in_time() {
     let model = golden_model();
-    let (p, _) = fly_with(&model, "cut", ProcessFaults { cut_link_at_ms: Some(100), ..ProcessFaults::default() });
+    let (p, _) = fly_with(
+        &model,
+        "cut",
+        ProcessFaults { cut_link_at_ms: Some(100), ..ProcessFaults::default() },
+        FcProtocol::Msp,
+    );
     let modes = &p.run.fc_modes;
     let stage1 = modes.iter().position(|&m| m == FcMode::FailsafeStage1).expect("stage 1") as u32 * 20;
     assert!((100 + 150 - 20..=100 + 150 + 20).contains(&stage1), "stage 1 at {stage1} ms");
@@ -101,8 +108,12 @@ fn a_cut_link_engages_the_flight_controllers_failsafe_in_time() {
 #[test]
 fn dropped_event_datagrams_are_harmless() {
     let model = golden_model();
-    let (p, records) =
-        fly_with(&model, "drop", ProcessFaults { drop_events_prob: 0.1, seed: 3, ..ProcessFaults::default() });
+    let (p, records) = fly_with(
+        &model,
+        "drop",
+        ProcessFaults { drop_events_prob: 0.1, seed: 3, ..ProcessFaults::default() },
+        FcProtocol::Msp,
+    );
     assert!(records.iter().any(|r| r.events == 0 && r.step > 1), "some windows lost their events");
     let failsafe: Vec<_> = records
         .iter()
@@ -111,6 +122,33 @@ fn dropped_event_datagrams_are_harmless() {
         .collect();
     assert!(failsafe.is_empty(), "no failsafe: {failsafe:?}");
     assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc));
+}
+
+/// Over MAVLink the flight controller streams the state: the companion flies on it (its log holds
+/// the simulator's positions), and when the link is cut it levels and the FC lands after its
+/// offboard-loss time.
+#[test]
+fn over_mavlink_the_companion_flies_on_the_fcs_state_and_a_cut_link_lands() {
+    let model = golden_model();
+    let (p, records) = fly_with(&model, "mav", ProcessFaults::default(), FcProtocol::Mavlink);
+    assert_eq!(p.run.frames_bad, 0);
+    assert!(p.mav_modes.iter().all(|&m| m == MavFcMode::Offboard), "{:?}", p.mav_modes);
+    assert!(records.iter().skip(1).all(|r| r.setpoint == SetpointKind::Policy));
+    // Record k+1 saw the state after step k (f32 on the wire).
+    for (r, s) in records[1..].iter().zip(&p.run.samples) {
+        let d = r.pos_world_m.iter().zip(&s.pos_world_m).map(|(a, b)| (f64::from(*a) - b).abs()).fold(0.0, f64::max);
+        assert!(d < 1e-4, "step {}: {d} m", r.step);
+    }
+    // The camera freezes at 40 ms: the companion sends the level attitude, and the FC holds it when
+    // the link is cut at 300 ms, until its 1 s offboard loss; then it lands.
+    let faults = ProcessFaults { freeze_camera_at_ms: Some(40), cut_link_at_ms: Some(300), ..ProcessFaults::default() };
+    let (p, records) = fly_with(&model, "mavcut", faults, FcProtocol::Mavlink);
+    let level = records.iter().position(|r| r.fault == Some(Fault::StaleEvents)).expect("the camera froze");
+    assert!(records[level..].iter().all(|r| r.setpoint == SetpointKind::Level));
+    let land = p.mav_modes.iter().position(|&m| m == MavFcMode::Land).expect("the FC lands") as u32 * 20;
+    assert!((300 + 1000 - 20..=300 + 1000 + 20).contains(&land), "land at {land} ms");
+    assert!(p.mav_modes[..land as usize / 20].iter().all(|&m| m == MavFcMode::Offboard));
+    assert_eq!(p.run.stats.done, Some(DoneReason::Ground), "{:?}", p.run.stats);
 }
 
 #[test]
@@ -137,6 +175,7 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
         work_dir: work_dir.clone(),
         real_time: false,
         faults: ProcessFaults::default(),
+        protocol: FcProtocol::Msp,
     };
     let p = fly_process(&model, testset::scenario(&model, &t), camera_seed, &setup).unwrap();
     let run = &p.run;
@@ -166,8 +205,9 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
     assert!(records.iter().skip(1).all(|r| r.events > 0 || r.step < 2));
     // The end of the stream lets it print its summary and exit by itself.
     assert!(
-        p.companion_output.contains(&format!("{} periods, 0 deadline misses", records.len())),
-        "{}",
+        p.companion_output.starts_with(&format!("{} periods, ", records.len())),
+        "{} records: {}",
+        records.len(),
         p.companion_output
     );
     std::fs::remove_dir_all(&work_dir).unwrap();

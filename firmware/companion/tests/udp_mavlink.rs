@@ -1,6 +1,6 @@
 //! End to end over MAVLink: the `evpilot-companion` binary talks UDP to a flight controller played
 //! by this test, which streams `HEARTBEAT`, `ATTITUDE` and `LOCAL_POSITION_NED` (NED, yawed 0.3 rad)
-//! and stops its heartbeats after 1.5 s. The companion must fly on that state (converted to the
+//! and goes silent after 1.5 s. The companion must fly on that state (converted to the
 //! world frame), send `SET_ATTITUDE_TARGET` with FRD rates and normalised thrust plus a 1 Hz
 //! heartbeat, and level at the held yaw once the link is lost, then descend.
 
@@ -69,15 +69,17 @@ fn flight_controller(sock: UdpSocket, companion: String, done: Arc<AtomicBool>) 
                     vz: 0.0,
                 }),
             ];
-            if start.elapsed() < Duration::from_millis(1500) {
-                msgs.push(MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                    custom_mode: 0,
-                    mavtype: MavType::MAV_TYPE_QUADROTOR,
-                    autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-                    base_mode: MavModeFlag::empty(),
-                    system_status: MavState::MAV_STATE_ACTIVE,
-                    mavlink_version: 3,
-                }));
+            msgs.push(MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                base_mode: MavModeFlag::empty(),
+                system_status: MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            }));
+            // After 1.5 s the flight controller is silent (the link is lost).
+            if start.elapsed() >= Duration::from_millis(1500) {
+                msgs.clear();
             }
             for m in &msgs {
                 seq = seq.wrapping_add(1);
@@ -188,7 +190,8 @@ path = "{}"
         assert!((m.thrust - (r.thrust_mps2 / max_thrust).clamp(0.0, 1.0)).abs() < 1e-6);
     }
 
-    // Heartbeats stop at 1.5 s: once 200 ms pass without one, every period levels at the held yaw.
+    // Silence from 1.5 s: once 200 ms pass without a frame, every period levels at the held yaw (the
+    // last state is kept: stale, but the link is the first fault).
     let lost = records.iter().position(|r| r.fault == Some(Fault::LinkLost)).expect("the link was lost");
     assert!(records[lost].t_ms >= 1_600, "lost at {} ms", records[lost].t_ms);
     for (r, m) in records[lost..].iter().zip(&got.targets[lost..]) {

@@ -90,7 +90,9 @@ impl MavEndpoint {
         Self { system_id, component_id, target_system, target_component, sequence: 0 }
     }
 
-    fn write(&mut self, message: &MavMessage, out: &mut [u8]) -> Result<usize, MavError> {
+    /// Writes any common-dialect `message` as a MAVLink 2 frame from this endpoint (next sequence
+    /// number) into `out`; returns the frame length.
+    pub fn write(&mut self, message: &MavMessage, out: &mut [u8]) -> Result<usize, MavError> {
         let header = MavHeader {
             system_id: u32::from(self.system_id),
             component_id: self.component_id,

@@ -15,7 +15,7 @@ use evpilot_hil::HilError;
 use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::{EventPolicy, fly_msp_events};
 use evpilot_hil::link::LinkFaults;
-use evpilot_hil::process::{ProcessFaults, ProcessSetup, fly_process};
+use evpilot_hil::process::{FcProtocol, ProcessFaults, ProcessSetup, fly_process};
 use evpilot_learn::LearnError;
 use evpilot_learn::eval::{self, EvalReport};
 use evpilot_learn::event_pilot::EventPilot;
@@ -55,6 +55,10 @@ pub struct SilArgs {
     /// Process-level mode without holding 50 Hz (as fast as the companion answers).
     #[arg(long)]
     pub no_real_time: bool,
+    /// Process-level mode: the flight controller — `msp` (Betaflight-style; state over UDP) or
+    /// `mavlink` (PX4-style; it streams the state).
+    #[arg(long, default_value = "msp", value_parser = ["msp", "mavlink"])]
+    pub fc: String,
 }
 
 /// Per-step latency of the blob's policy step in the loop, ms.
@@ -254,7 +258,7 @@ pub fn sil_process(
     blob_path: &Path,
     checkpoint: &Path,
     companion: &Path,
-    real_time: bool,
+    (real_time, protocol): (bool, FcProtocol),
     out: &Path,
 ) -> Result<ProcessSummary> {
     let model = EnvModel::new(cfg.sim.clone())?;
@@ -271,13 +275,17 @@ pub fn sil_process(
             work_dir: out.join("flights").join(format!("forest-{:02}", case.index)),
             real_time,
             faults: ProcessFaults::default(),
+            protocol,
         };
         let p = fly_process(&model, scenario, case.seed, &setup).map_err(learn_error)?;
         let (samples, stats) = (p.run.samples.clone(), p.run.stats);
         flights.lock().map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?.push(p);
         Ok((samples, stats))
     };
-    let label = "Approx IL student, int8 blob in the evpilot-companion process";
+    let label = match protocol {
+        FcProtocol::Msp => "Approx IL student, int8 blob in the evpilot-companion process (MSP)",
+        FcProtocol::Mavlink => "Approx IL student, int8 blob in the evpilot-companion process (MAVLink)",
+    };
     // One flight at a time: each holds the control rate against the wall clock.
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let fixed = pool.install(|| eval::evaluate_with(&model, label, &cases, &fly, Some(out), &|| bar.inc(1)))?;
@@ -317,8 +325,10 @@ pub fn run(args: &SilArgs) -> Result<()> {
                  or pass --companion",
             )?,
         };
-        let out = out.join("process");
-        let s = sil_process(&cfg, &blob, &checkpoint, &companion, !args.no_real_time, &out)?;
+        let (protocol, dir) =
+            if args.fc == "mavlink" { (FcProtocol::Mavlink, "process-mavlink") } else { (FcProtocol::Msp, "process") };
+        let out = out.join(dir);
+        let s = sil_process(&cfg, &blob, &checkpoint, &companion, (!args.no_real_time, protocol), &out)?;
         write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
         print!("{}:\n{}", s.fixed.policy, crate::teacher_cmd::summary_lines(&s.fixed));
         println!(
