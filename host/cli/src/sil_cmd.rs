@@ -332,7 +332,7 @@ pub fn run(args: &SilArgs) -> Result<()> {
         write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
         print!("{}:\n{}", s.fixed.policy, crate::teacher_cmd::summary_lines(&s.fixed));
         println!(
-            "round trip (events out → MSP back): median {:.3} ms, p99 {:.3} ms; {} of {} steps inside the period ({:.2} %)",
+            "round trip (events out → command back): median {:.3} ms, p99 {:.3} ms; {} of {} steps inside the period ({:.2} %)",
             s.round_trip.median_ms,
             s.round_trip.p99_ms,
             s.steps - s.late_steps,
