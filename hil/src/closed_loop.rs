@@ -99,26 +99,6 @@ impl MspChain {
         }
     }
 
-    /// Sends `action` at control step `k` and returns the normalised action the FC's output amounts to.
-    fn apply(
-        &mut self,
-        model: &EnvModel,
-        k: u32,
-        action: [f32; 4],
-        quad: &QuadState<f64>,
-    ) -> Result<[f32; 4], SimError> {
-        let now_ms = k * self.dt_ms;
-        let scaling = &model.quad.scaling;
-        let cmd = scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
-        let n = msp::encode_set_raw_rc(Version::V1, &self.mapper.of_command(&cmd), &mut self.frame).unwrap_or(0);
-        self.arrived.clear();
-        self.link.transmit(&self.frame[..n], now_ms, &mut self.arrived);
-        self.fc.receive(&self.arrived, now_ms);
-        let out = self.fc.update(now_ms, quad);
-        self.fc_modes.push(self.fc.mode());
-        applied_action(scaling, &out)
-    }
-
     fn finish(self, samples: Vec<Sample>, stats: EpisodeStats, policy_step_s: Vec<f64>) -> ClosedLoopRun {
         let rx = self.fc.rx_stats();
         ClosedLoopRun {
@@ -153,7 +133,16 @@ impl Chain for MspChain {
         action: [f32; 4],
         quad: &QuadState<f64>,
     ) -> Result<[f32; 4], SimError> {
-        MspChain::apply(self, model, k, action, quad)
+        let now_ms = k * self.dt_ms;
+        let scaling = &model.quad.scaling;
+        let cmd = scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
+        let n = msp::encode_set_raw_rc(Version::V1, &self.mapper.of_command(&cmd), &mut self.frame).unwrap_or(0);
+        self.arrived.clear();
+        self.link.transmit(&self.frame[..n], now_ms, &mut self.arrived);
+        self.fc.receive(&self.arrived, now_ms);
+        let out = self.fc.update(now_ms, quad);
+        self.fc_modes.push(self.fc.mode());
+        applied_action(scaling, &out)
     }
 }
 

@@ -28,17 +28,21 @@ fn golden_model() -> EnvModel {
     EnvModel::new(cfg).unwrap()
 }
 
-fn fly_with(model: &EnvModel, name: &str, faults: ProcessFaults, protocol: FcProtocol) -> (ProcessRun, Vec<LogRecord>) {
-    let work_dir = std::env::temp_dir().join(format!("evpilot-process-{name}-{}", std::process::id()));
-    let setup = ProcessSetup {
+/// This crate's binary flying the golden blob in `work_dir` (as fast as it answers).
+fn setup(name: &str, faults: ProcessFaults, protocol: FcProtocol) -> ProcessSetup {
+    ProcessSetup {
         companion: env!("CARGO_BIN_EXE_evpilot-companion").into(),
         blob: GOLDEN_BLOB.into(),
         state_inputs: "full".into(),
-        work_dir: work_dir.clone(),
+        work_dir: std::env::temp_dir().join(format!("evpilot-process-{name}-{}", std::process::id())),
         real_time: false,
         faults,
         protocol,
-    };
+    }
+}
+
+fn fly_with(model: &EnvModel, name: &str, faults: ProcessFaults, protocol: FcProtocol) -> (ProcessRun, Vec<LogRecord>) {
+    let setup = setup(name, faults, protocol);
     // The middle of an empty box: the random golden student has room to misbehave before the fault.
     let scenario = Scenario {
         forest: Forest::from_trees(&model.cfg.world, Vec::new()),
@@ -47,7 +51,7 @@ fn fly_with(model: &EnvModel, name: &str, faults: ProcessFaults, protocol: FcPro
     };
     let p = fly_process(model, scenario, 7, &setup).unwrap();
     let records = flight_log::records(&std::fs::read(&p.log).unwrap()).map(Result::unwrap).collect();
-    std::fs::remove_dir_all(&work_dir).unwrap();
+    std::fs::remove_dir_all(&setup.work_dir).unwrap();
     (p, records)
 }
 
@@ -167,16 +171,7 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
         fly_msp_events(&model, testset::scenario(&model, &t), LinkFaults::default(), 1, camera_seed, &mut pilot)
             .unwrap();
 
-    let work_dir = std::env::temp_dir().join(format!("evpilot-process-sil-{}", std::process::id()));
-    let setup = ProcessSetup {
-        companion: env!("CARGO_BIN_EXE_evpilot-companion").into(),
-        blob: GOLDEN_BLOB.into(),
-        state_inputs: "full".into(),
-        work_dir: work_dir.clone(),
-        real_time: false,
-        faults: ProcessFaults::default(),
-        protocol: FcProtocol::Msp,
-    };
+    let setup = setup("equal", ProcessFaults::default(), FcProtocol::Msp);
     let p = fly_process(&model, testset::scenario(&model, &t), camera_seed, &setup).unwrap();
     let run = &p.run;
     assert_eq!(run.frames_bad, 0);
@@ -210,5 +205,5 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
         records.len(),
         p.companion_output
     );
-    std::fs::remove_dir_all(&work_dir).unwrap();
+    std::fs::remove_dir_all(&setup.work_dir).unwrap();
 }
