@@ -111,11 +111,14 @@ pub struct ControlConfig {
     pub command_world_mps: [f32; 3],
     /// What paces the loop.
     pub clock: Clock,
+    /// Local address for command datagrams (`evpilot_core::wire`): each replaces the commanded
+    /// velocity; `command_world_mps` holds until the first.
+    pub command_bind: Option<String>,
 }
 
 impl Default for ControlConfig {
     fn default() -> Self {
-        Self { rate_hz: 50, command_world_mps: [8.0, 0.0, 0.0], clock: Clock::Wall }
+        Self { rate_hz: 50, command_world_mps: [8.0, 0.0, 0.0], clock: Clock::Wall, command_bind: None }
     }
 }
 

@@ -19,6 +19,7 @@ use evpilot_core::rc::RcMapper;
 use evpilot_core::{ActionScaling, CtbrCommand};
 
 use crate::CompanionError;
+use crate::command::UdpCommand;
 use crate::config::{Clock, CompanionConfig, ProtocolConfig};
 use crate::events::{EventSource, EventWindow};
 use crate::flight_log::FlightLogWriter;
@@ -35,6 +36,8 @@ pub struct Io {
     pub events: Box<dyn EventSource>,
     /// The state datagram source (`[state] source = "udp"`).
     pub udp_state: Option<UdpState>,
+    /// The command source (`[control] command_bind`).
+    pub command: Option<UdpCommand>,
     /// The link to the flight controller (`None`: nothing to read or write, e.g. a dry run without one).
     pub link: Option<Transport>,
     /// Log commands without sending them.
@@ -60,6 +63,7 @@ pub struct Companion<'a> {
     last_fc_rx_us: u64,
     last_heartbeat_us: Option<u64>,
     prev_action: [f32; 4],
+    cmd_world_mps: [f32; 3],
     step: u32,
     rx_buf: Vec<u8>,
     tx_buf: [u8; 2 * mav::MAX_FRAME_LEN],
@@ -138,6 +142,7 @@ impl<'a> Companion<'a> {
             last_fc_rx_us: 0,
             last_heartbeat_us: None,
             prev_action: hover_action,
+            cmd_world_mps: cfg.control.command_world_mps,
             step: 0,
             rx_buf: vec![0; 4096],
             tx_buf: [0; 2 * mav::MAX_FRAME_LEN],
@@ -226,13 +231,16 @@ impl<'a> Companion<'a> {
         if let Some(src) = self.io.udp_state.as_mut() {
             src.poll(&mut self.tracker, now_us)?;
         }
+        if let Some(cmd) = self.io.command.as_mut().map(UdpCommand::poll).transpose()?.flatten() {
+            self.cmd_world_mps = cmd;
+        }
         self.window.poll(self.io.events.as_mut(), now_us)?;
         let (counts, stats) = self.window.stack(now_us);
         let state = self.tracker.state();
 
         let policy_start = Instant::now();
         let acted = state.and_then(|v| {
-            let cmd_body = v.command_body_mps(self.cfg.control.command_world_mps);
+            let cmd_body = v.command_body_mps(self.cmd_world_mps);
             let mut values = [0f32; MAX_VECTOR];
             let n = self.cfg.model.state_inputs.len();
             v.write_state(self.cfg.model.state_inputs, &mut values[..n]);
@@ -318,7 +326,7 @@ impl<'a> Companion<'a> {
             pos_world_m: state.map_or([f32::NAN; 3], |s| s.pos_world_m),
             vel_world_mps: state.map_or([f32::NAN; 3], |s| s.vel_world_mps),
             rpy_rad: state.map_or([f32::NAN; 3], |s| euler_of_rotation(&s.r_world_body)),
-            cmd_world_mps: self.cfg.control.command_world_mps,
+            cmd_world_mps: self.cmd_world_mps,
             action: acted.map_or([f32::NAN; 4], |(a, _)| a),
             thrust_mps2,
             rate_rad_s,

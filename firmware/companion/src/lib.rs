@@ -1,11 +1,12 @@
 //! `evpilot-companion`: the program that flies an exported student on the companion computer (a
 //! Jetson, aarch64 Linux). It owns the event sources (AEDAT4 replay, UDP), the vehicle-state sources
-//! (MAVLink from the flight controller, UDP from an external positioning system), the serial/UDP
-//! links, the deadline-monitored control loop around `evpilot-core`'s policy, failsafe and protocol
+//! (MAVLink from the flight controller, UDP from an external positioning system), the command
+//! source (configuration, UDP), the serial/UDP links, the deadline-monitored control loop around `evpilot-core`'s policy, failsafe and protocol
 //! encoders, and the flight log. It must never redefine a contract `evpilot-core` owns (event stack,
 //! action scaling, MSP/MAVLink framing, failsafe, log records), and it never allocates in the loop's
 //! policy step.
 
+pub mod command;
 pub mod config;
 pub mod control;
 pub mod events;

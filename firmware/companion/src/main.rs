@@ -7,6 +7,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use evpilot_companion::command::UdpCommand;
 use evpilot_companion::config::{self, Clock, EventSourceKind, ProtocolConfig, StateSourceKind};
 use evpilot_companion::control::{self, Companion, Io, quantile};
 use evpilot_companion::events::EventSource;
@@ -85,7 +86,8 @@ fn main() -> Result<()> {
     let header = LogHeader { blob_crc: crc32(&bytes), control_hz: cfg.control.rate_hz, protocol, start_unix_s };
     let log_path = expand_path(args.log.as_deref().unwrap_or(&cfg.log.path), start_unix_s);
     let log = FlightLogWriter::create(&log_path, &header)?;
-    let io = Io { events, udp_state, link, dry_run: args.dry_run, log };
+    let command = cfg.control.command_bind.as_deref().map(UdpCommand::bind).transpose()?;
+    let io = Io { events, udp_state, command, link, dry_run: args.dry_run, log };
     let rate_hz = cfg.control.rate_hz;
     let mut companion = Companion::new(cfg, blob, &mut arena, io)?;
     tracing::info!(

@@ -22,6 +22,7 @@ use evpilot_core::event_stack::Event;
 use evpilot_core::failsafe::{FailsafeState, Fault, Setpoint};
 use evpilot_core::flight_log::{self, FLAG_LINK_UP, FLAG_SENT, FLAG_STATE_VALID, LogHeader, Protocol, SetpointKind};
 use evpilot_core::msp::{self, Direction, MSP_SET_RAW_RC, Version};
+use evpilot_core::wire::encode_command;
 use serialport::{SerialPort, TTYPort};
 
 const GOLDEN_BLOB: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../core/tests/golden/tiny-student.evb");
@@ -199,7 +200,14 @@ fn the_companion_flies_msp_over_a_pty_and_levels_when_the_state_goes_stale() {
         (crc32(&std::fs::read(GOLDEN_BLOB).unwrap()), 50, Protocol::Msp)
     );
     let records: Vec<_> = flight_log::records(&bytes).map(Result::unwrap).collect();
-    assert_eq!(records.len(), frames.len());
+    // The frame of the very last period can be lost with the PTY's hang-up when the companion exits
+    // (Linux drops what the master has not read yet); every other one arrives.
+    assert!(
+        records.len() == frames.len() || records.len() == frames.len() + 1,
+        "{} vs {}",
+        records.len(),
+        frames.len()
+    );
     for (r, f) in records.iter().zip(&frames) {
         assert_eq!(&r.rc_us, f, "step {}", r.step);
     }
@@ -232,21 +240,27 @@ fn the_companion_flies_msp_over_a_pty_and_levels_when_the_state_goes_stale() {
 }
 
 /// `--dry-run` without a flight controller: the loop runs and logs its commands, none is sent, and
-/// the missing link is no fault.
+/// the missing link is no fault. A command datagram halfway changes the commanded velocity.
 #[test]
 fn a_dry_run_logs_commands_without_a_flight_controller() {
     let dir: PathBuf = std::env::temp_dir().join(format!("evpilot-companion-dry-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     aedat4::write(&dir.join("bar.aedat4"), 48, 36, &sweeping_bar(2_000_000), 10_000).unwrap();
     let state_port = free_udp_port();
-    let cfg_text = config(&dir, "/dev/evpilot-no-such-port", state_port);
+    let command_port = free_udp_port();
+    let cfg_text = config(&dir, "/dev/evpilot-no-such-port", state_port)
+        .replace("[control]\n", &format!("[control]\ncommand_bind = \"127.0.0.1:{command_port}\"\n"));
     std::fs::write(dir.join("companion.toml"), &cfg_text).unwrap();
     let sender = std::thread::spawn(move || {
         let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
         let start = Instant::now();
         while start.elapsed() < Duration::from_millis(1200) {
-            let bytes = encode_datagram(start.elapsed().as_micros() as u64, &hover_state(), [1.0, 0.0, 0.0, 0.0]);
+            let t_us = start.elapsed().as_micros() as u64;
+            let bytes = encode_datagram(t_us, &hover_state(), [1.0, 0.0, 0.0, 0.0]);
             tx.send_to(&bytes, ("127.0.0.1", state_port)).unwrap();
+            if start.elapsed() > Duration::from_millis(500) {
+                tx.send_to(&encode_command(t_us, [3.0, 0.5, 0.0]), ("127.0.0.1", command_port)).unwrap();
+            }
             std::thread::sleep(Duration::from_millis(10));
         }
     });
@@ -265,5 +279,9 @@ fn a_dry_run_logs_commands_without_a_flight_controller() {
     assert!(records.len() >= 30, "{} records", records.len());
     assert!(records.iter().all(|r| r.flags & FLAG_SENT == 0 && r.flags & FLAG_LINK_UP != 0));
     assert!(records.iter().any(|r| r.setpoint == SetpointKind::Policy), "the policy flies (on paper)");
+    let commands: Vec<[f32; 3]> = records.iter().map(|r| r.cmd_world_mps).collect();
+    let switch = commands.iter().position(|c| *c == [3.0, 0.5, 0.0]).expect("the UDP command arrived");
+    assert!(switch > 5 && commands[..switch].iter().all(|c| *c == [6.0, 0.0, 0.0]), "the config's until then");
+    assert!(commands[switch..].iter().all(|c| *c == [3.0, 0.5, 0.0]), "and it holds");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -9,6 +9,8 @@
 //!   time (0 reads as 1: a camera sends one record per event; a simulator may aggregate).
 //! - **State:** a 60-byte datagram, little-endian, evpilot's frames: `t_us: u64`, `pos_world_m: f32×3`,
 //!   `q_world_body: f32×4 (w, x, y, z)`, `vel_world_mps: f32×3`, `omega_body_rad_s: f32×3`.
+//! - **Command:** a 20-byte datagram: `t_us: u64`, `cmd_world_mps: f32×3` (direction × target speed,
+//!   world frame).
 
 use crate::event_stack::Event;
 
@@ -16,6 +18,31 @@ use crate::event_stack::Event;
 pub const EVENT_RECORD_LEN: usize = 16;
 /// Bytes of a state datagram.
 pub const STATE_DATAGRAM_LEN: usize = 60;
+/// Bytes of a command datagram.
+pub const COMMAND_DATAGRAM_LEN: usize = 20;
+
+/// The bytes of a command datagram: sender time `t_us`, commanded velocity `cmd_world_mps`.
+pub fn encode_command(t_us: u64, cmd_world_mps: [f32; 3]) -> [u8; COMMAND_DATAGRAM_LEN] {
+    let mut out = [0u8; COMMAND_DATAGRAM_LEN];
+    out[..8].copy_from_slice(&t_us.to_le_bytes());
+    for (chunk, x) in out[8..].chunks_exact_mut(4).zip(cmd_world_mps) {
+        chunk.copy_from_slice(&x.to_le_bytes());
+    }
+    out
+}
+
+/// The commanded velocity in a command datagram; `None` unless it is exactly
+/// [`COMMAND_DATAGRAM_LEN`] bytes of finite values.
+pub fn decode_command(bytes: &[u8]) -> Option<[f32; 3]> {
+    if bytes.len() != COMMAND_DATAGRAM_LEN {
+        return None;
+    }
+    let mut v = [0f32; 3];
+    for (x, c) in v.iter_mut().zip(bytes[8..].chunks_exact(4)) {
+        *x = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+    }
+    v.iter().all(|x| x.is_finite()).then_some(v)
+}
 
 /// One record of an event datagram.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -134,6 +161,15 @@ mod tests {
         bad[12] = 7;
         assert_eq!(decode_event_record(&bad), None);
         assert_eq!(decode_event_record(&b[..15]), None);
+    }
+
+    #[test]
+    fn command_datagrams_round_trip_and_reject_non_finite_values() {
+        let b = encode_command(7, [6.0, -1.0, 0.0]);
+        assert_eq!(&b[8..12], &6.0f32.to_le_bytes());
+        assert_eq!(decode_command(&b), Some([6.0, -1.0, 0.0]));
+        assert_eq!(decode_command(&encode_command(7, [f32::NAN, 0.0, 0.0])), None);
+        assert_eq!(decode_command(&b[..19]), None);
     }
 
     #[test]
