@@ -193,7 +193,11 @@ fn encode(shard: &Shard, shapes: &Shapes) -> Result<Vec<u8>, String> {
     let n = shard.len() as u64;
     let [h, w, c] = shapes.events_hwc.map(|v| v as u64);
     let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opts = zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+    // A fixed entry time (1980-01-01, the zip epoch): the same data gives the same bytes whenever it
+    // is written (a dependency may turn on zip's `time` feature, which stamps entries with now).
+    let opts = zip::write::FileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated)
+        .last_modified_time(zip::DateTime::default());
     macro_rules! member {
         ($name:expr, $shape:expr, $data:expr) => {{
             zip.start_file(format!("{}.npy", $name), opts).map_err(|e| e.to_string())?;
@@ -606,6 +610,11 @@ pub(crate) mod tests {
         let dir = tmp("resume");
         generate(&model, &teacher, &cfg, DomainShift::default(), 5, "h", &dir, &|_| ()).unwrap();
         let complete = files(&dir);
+        // Every zip entry carries the zip epoch (time 0, date 1980-01-01), not the time it was written:
+        // a resume in another second must give the same bytes.
+        for bytes in complete.values() {
+            assert_eq!(&bytes[10..14], &[0, 0, 0x21, 0], "the first entry's modification time and date");
+        }
         // A writer killed mid-run: one shard never listed, one torn, a stray temporary file.
         let mut m = Manifest::read(&dir).unwrap();
         let lost = m.shards.remove(2);
