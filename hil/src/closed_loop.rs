@@ -66,7 +66,7 @@ pub struct ClosedLoopRun {
 }
 
 /// The normalised action a flight controller's CTBR output amounts to.
-fn applied_action(scaling: &ActionScaling, out: &Ctbr<f64>) -> Result<[f32; 4], SimError> {
+pub(crate) fn applied_action(scaling: &ActionScaling, out: &Ctbr<f64>) -> Result<[f32; 4], SimError> {
     let applied = CtbrCommand {
         thrust_mps2: out.thrust_mps2 as f32,
         rate_rad_s: [out.rate_body_rad_s.x as f32, out.rate_body_rad_s.y as f32, out.rate_body_rad_s.z as f32],

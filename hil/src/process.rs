@@ -19,11 +19,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use evpilot_core::ActionScaling;
 use evpilot_core::event_stack::{Event, EventStackSpec};
 use evpilot_core::mav::{MAX_FRAME_LEN, MavEndpoint, MavMessage};
 use evpilot_core::msp::{Direction, Frame, MSP_SET_RAW_RC, Version};
 use evpilot_core::wire::{EventRecord, StateDatagram, encode_event_record};
-use evpilot_core::{ActionScaling, CtbrCommand};
 use evpilot_sim::dynamics::{Ctbr, QuadState};
 use evpilot_sim::events::camera_rig::EventCamera;
 use evpilot_sim::math::Vec3;
@@ -34,7 +34,7 @@ use rand_chacha::ChaCha8Rng;
 use serialport::{SerialPort, TTYPort};
 
 use crate::HilError;
-use crate::closed_loop::{ClosedLoopRun, default_fc, default_mav_fc};
+use crate::closed_loop::{ClosedLoopRun, applied_action, default_fc, default_mav_fc};
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::mav_fc::{MavFcMode, SimulatedMavFc};
 use mavlink::dialects::common::{
@@ -424,11 +424,7 @@ pub fn fly_process(
         events.clear();
         if released {
             let out = fc.update(now_ms, env.quad(), &mut modes);
-            let applied = CtbrCommand {
-                thrust_mps2: out.thrust_mps2 as f32,
-                rate_rad_s: [out.rate_body_rad_s.x, out.rate_body_rad_s.y, out.rate_body_rad_s.z].map(|r| r as f32),
-            };
-            let a = scaling.action(&applied).map_err(|e| HilError::Policy(format!("FC output: {e:?}")))?;
+            let a = applied_action(&scaling, &out)?;
             let before = *env.quad();
             substeps.clear();
             let step = env.step_recording(a, &mut substeps)?;
