@@ -47,7 +47,7 @@ impl Camera {
     }
 
     /// Unit world direction of the ray through the centre of pixel `(u, v)`.
-    #[inline]
+    #[inline(always)]
     pub fn ray_world(&self, rot: &[[f64; 3]; 3], u: usize, v: usize) -> [f64; 3] {
         let x = (u as f64 + 0.5 - 0.5 * self.width as f64) / self.focal_px;
         let y = (v as f64 + 0.5 - 0.5 * self.height as f64) / self.focal_px;
@@ -58,5 +58,50 @@ impl Camera {
         ];
         let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         [d[0] / n, d[1] / n, d[2] / n]
+    }
+}
+
+/// The unit world rays of one image row, one slice per axis (so that they are built in lanes).
+#[derive(Clone, Debug, Default)]
+pub struct RayRow {
+    /// World x components.
+    pub x: Vec<f64>,
+    /// World y components.
+    pub y: Vec<f64>,
+    /// World z components.
+    pub z: Vec<f64>,
+}
+
+impl RayRow {
+    /// Room for a row of `width` rays.
+    pub fn new(width: usize) -> Self {
+        Self { x: vec![0.0; width], y: vec![0.0; width], z: vec![0.0; width] }
+    }
+
+    /// The rays of row `v` of `camera` under the camera → world rotation `rot`, each bit for bit
+    /// [`Camera::ray_world`], in lanes (AVX2 when the CPU has it).
+    pub fn fill(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { self.fill_avx2(camera, rot, v) };
+            return;
+        }
+        self.fill_generic(camera, rot, v);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn fill_avx2(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize) {
+        self.fill_generic(camera, rot, v);
+    }
+
+    #[inline(always)]
+    fn fill_generic(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize) {
+        let n = camera.width.min(self.x.len()).min(self.y.len()).min(self.z.len());
+        let (xs, ys, zs) = (&mut self.x[..n], &mut self.y[..n], &mut self.z[..n]);
+        for u in 0..n {
+            [xs[u], ys[u], zs[u]] = camera.ray_world(rot, u, v);
+        }
     }
 }

@@ -1,13 +1,15 @@
 //! The camera renderer: grayscale intensity of the forest by ray casting, for event generation.
 //!
 //! A pinhole camera ([`camera::Camera`]) rigidly mounted on the quadrotor casts one ray per pixel.
-//! Trees are textured cylinders from the ground to the world's ceiling, found by a 2-D grid traversal
-//! of the ray's horizontal projection ([`scene::Scene`]); the ground is a textured plane at z = 0; the rest is sky with a
+//! Trees are textured cylinders from the ground to the world's ceiling; which one a ray meets first
+//! depends only on its horizontal direction, looked up in a per-frame azimuth index of the trees
+//! ([`fan::AzimuthFan`], checked against a 2-D grid traversal, [`scene::Scene::cast`]); the ground is a textured plane at z = 0; the rest is sky with a
 //! gradient and clouds ([`texture`]). Everything is a pure function of the scene, the pose and the
 //! seed of the textures, so the same inputs give the same bytes, whatever the thread count.
 
 pub mod camera;
 pub mod distance_bands;
+pub mod fan;
 pub mod scene;
 pub mod texture;
 
@@ -16,8 +18,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use rayon::prelude::*;
 
 use crate::dynamics::QuadState;
-use camera::Camera;
+use camera::{Camera, RayRow};
+use fan::{AzimuthFan, RowCast};
 use scene::{Hit, Scene};
+use texture::{Texel, TexelRow};
 
 /// Frames rendered by this process so far (all threads), so a stage can prove it rendered none.
 static FRAMES_RENDERED: AtomicU64 = AtomicU64::new(0);
@@ -29,6 +33,9 @@ pub fn frames_rendered() -> u64 {
 
 /// Renders `quad`'s camera view of `scene` into `intensity` (row-major, `width × height`, values in
 /// [0, 1]) and, when given, the depth along each ray (m; `f32::INFINITY` for sky) into `depth_m`.
+///
+/// Row by row: the rays in lanes, each ray's first hit from the frame's [`AzimuthFan`], then the
+/// texels shaded in lanes.
 pub fn render(
     camera: &Camera,
     scene: &Scene,
@@ -38,23 +45,30 @@ pub fn render(
 ) {
     FRAMES_RENDERED.fetch_add(1, Ordering::Relaxed);
     let (origin, rot) = camera.pose(quad);
+    let fan = AzimuthFan::new(scene, origin);
     let w = camera.width;
+    let depth_rows = depth_m.map(|d| d.par_chunks_mut(w));
     let rows = intensity.par_chunks_mut(w).enumerate();
-    match depth_m {
-        Some(depth) => rows.zip(depth.par_chunks_mut(w)).for_each(|((v, row), drow)| {
-            for (u, (px, d)) in row.iter_mut().zip(drow.iter_mut()).enumerate() {
-                let dir = camera.ray_world(&rot, u, v);
-                let hit = scene.cast(origin, dir);
-                *px = texture::shade(scene, origin, dir, &hit);
+    let scratch = || (RayRow::new(w), RowCast::new(w), vec![Hit::Sky; w], TexelRow::new(w));
+    let row = |(rays, cast, hits, texels): &mut (RayRow, RowCast, Vec<Hit>, TexelRow),
+               v: usize,
+               out: &mut [f32],
+               depth: Option<&mut [f32]>| {
+        rays.fill(camera, &rot, v);
+        fan.cast_row(scene, origin, rays, cast, hits);
+        for (u, hit) in hits.iter().enumerate() {
+            texels.set(u, Texel::of_hit(scene, origin, [rays.x[u], rays.y[u], rays.z[u]], hit));
+        }
+        if let Some(d) = depth {
+            for (d, hit) in d.iter_mut().zip(hits.iter()) {
                 *d = hit.distance_m() as f32;
             }
-        }),
-        None => rows.for_each(|(v, row)| {
-            for (u, px) in row.iter_mut().enumerate() {
-                let dir = camera.ray_world(&rot, u, v);
-                *px = texture::shade(scene, origin, dir, &scene.cast(origin, dir));
-            }
-        }),
+        }
+        texels.shade(out);
+    };
+    match depth_rows {
+        Some(depth) => rows.zip(depth).for_each_init(scratch, |s, ((v, out), d)| row(s, v, out, Some(d))),
+        None => rows.for_each_init(scratch, |s, (v, out)| row(s, v, out, None)),
     }
 }
 

@@ -106,21 +106,35 @@ impl Scene {
         &self.trees
     }
 
-    /// First hit of the unit ray `o + t·d`, `t ∈ (0, max_range]`. Trees reach from the ground to
-    /// `tree_height_m`; a ray rising above their tops sees only sky beyond.
+    /// First hit of the unit ray `o + t·d`, `t ∈ (0, max_range]`, by grid traversal (the reference
+    /// for [`super::fan::AzimuthFan::cast`]). Trees reach from the ground to `tree_height_m`; a ray
+    /// rising above their tops sees only sky beyond.
     pub fn cast(&self, o: [f64; 3], d: [f64; 3]) -> Hit {
-        let t_ground = if d[2] < 0.0 && o[2] > 0.0 { -o[2] / d[2] } else { f64::INFINITY };
-        let t_top = if d[2] > 0.0 { ((self.tree_height_m - o[2]) / d[2]).max(0.0) } else { f64::INFINITY };
-        let t_max = t_ground.min(t_top).min(self.max_range_m);
+        let (t_ground, t_max) = self.ray_limits(o, d);
         let hxy = (d[0] * d[0] + d[1] * d[1]).sqrt();
         if let Some(hit) = (hxy > 1e-12).then(|| self.trees_along(o, d, t_max)).flatten() {
             return hit;
         }
+        self.beyond_trees(t_ground)
+    }
+
+    /// The ray's distance to the ground (infinite if it never gets there) and the distance within
+    /// which a tree hit counts: before the ground, the tree tops and the range.
+    #[inline(always)]
+    pub(crate) fn ray_limits(&self, o: [f64; 3], d: [f64; 3]) -> (f64, f64) {
+        let t_ground = if d[2] < 0.0 && o[2] > 0.0 { -o[2] / d[2] } else { f64::INFINITY };
+        let t_top = if d[2] > 0.0 { ((self.tree_height_m - o[2]) / d[2]).max(0.0) } else { f64::INFINITY };
+        (t_ground, t_ground.min(t_top).min(self.max_range_m))
+    }
+
+    /// What a ray that meets no tree sees: the ground if it is within range, else sky.
+    #[inline]
+    pub(crate) fn beyond_trees(&self, t_ground: f64) -> Hit {
         if t_ground <= self.max_range_m { Hit::Ground { t: t_ground } } else { Hit::Sky }
     }
 
     /// Nearest tree hit with `t < t_max` by 2-D grid traversal.
-    fn trees_along(&self, o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<Hit> {
+    pub(crate) fn trees_along(&self, o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<Hit> {
         let c = self.cell_m;
         let (px, py) = ((o[0] - self.origin_m[0]) / c, (o[1] - self.origin_m[1]) / c);
         let (nx, ny) = (self.n[0] as i64, self.n[1] as i64);

@@ -83,6 +83,74 @@ fn grid_traversal_finds_the_nearest_tree_like_brute_force() {
 }
 
 #[test]
+fn azimuth_fan_finds_the_same_hits_as_the_grid_traversal() {
+    use rand::{Rng, SeedableRng};
+    let world = WorldConfig::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut trees, mut overflowing) = (0, 0);
+    // Sparse to very dense forests (the densest overflow some bins into the grid fallback).
+    for density in [0.02, 0.08, 0.6] {
+        let forest = Forest::generate(&world, density, [50.0, 50.0], &mut rng);
+        let scene = Scene::new(&forest, 4.0, 150.0, 1);
+        for _ in 0..40 {
+            let o = [rng.random_range(-5.0..105.0), rng.random_range(-5.0..105.0), rng.random_range(0.2..6.0)];
+            let fan = super::fan::AzimuthFan::new(&scene, o);
+            overflowing += fan.overflowing_bins();
+            for i in 0..2000 {
+                // Every tenth ray exactly along an axis or a diagonal (bin and quadrant edges).
+                let a: f64 = if i % 10 == 0 {
+                    f64::from(i / 10 % 8) * core::f64::consts::FRAC_PI_4
+                } else {
+                    rng.random_range(-3.2..3.2)
+                };
+                let e: f64 = rng.random_range(-1.5..1.5);
+                let d = [a.cos() * e.cos(), a.sin() * e.cos(), e.sin()];
+                let (got, want) = (fan.cast(&scene, o, d), scene.cast(o, d));
+                assert_eq!(got, want, "{o:?} {d:?}");
+                trees += usize::from(matches!(want, Hit::Tree { .. }));
+            }
+        }
+    }
+    assert!(trees > 50_000 && overflowing > 0, "the rays hit trees ({trees}) and some bins overflow ({overflowing})");
+}
+
+#[test]
+fn rows_in_lanes_are_bit_for_bit_the_per_pixel_rays_and_texels() {
+    use super::camera::RayRow;
+    use super::texture::{Texel, TexelRow};
+    let cam = Camera::new(203, 7, 100.0, 15.0, [0.1, 0.0, 0.05]);
+    let (_, rot) = cam
+        .pose(&QuadState { att_world_body: Quat::new(0.9, 0.2, -0.3, 0.1).normalized(), ..pose(1.0, 2.0, 3.0, 0.0) });
+    let mut rays = RayRow::new(cam.width);
+    let mut texels = TexelRow::new(cam.width);
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4);
+    for v in 0..cam.height {
+        rays.fill(&cam, &rot, v);
+        let mut want = Vec::new();
+        for u in 0..cam.width {
+            assert_eq!([rays.x[u], rays.y[u], rays.z[u]], cam.ray_world(&rot, u, v));
+            // Coordinates across lattice cells of both signs, large ones included.
+            let t = Texel {
+                u: rand::Rng::random_range(&mut rng, -300.0..300.0),
+                v: rand::Rng::random_range(&mut rng, -3.0..3.0),
+                seed: rand::Rng::random(&mut rng),
+                offset: rand::Rng::random_range(&mut rng, -0.2..0.8),
+                gain: rand::Rng::random_range(&mut rng, 0.0..0.9),
+            };
+            texels.set(u, t);
+            want.push(t.intensity());
+        }
+        let mut got = vec![0.0f32; cam.width];
+        texels.shade(&mut got);
+        assert_eq!(
+            got.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            want.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
+        assert!(want.iter().all(|x| (0.0..=1.0).contains(x)));
+    }
+}
+
+#[test]
 fn same_pose_same_bytes_whatever_the_thread_count() {
     let world = WorldConfig::default();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(2);
