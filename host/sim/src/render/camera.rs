@@ -2,6 +2,8 @@
 //! mounting offset. Pixel rays are built in the camera frame (x right, y down, z forward) and rotated
 //! into the body frame (FLU) and the world.
 
+use core::ops::Range;
+
 use crate::dynamics::QuadState;
 use crate::math::Vec3;
 
@@ -46,7 +48,7 @@ impl Camera {
         ([o.x, o.y, o.z], [[rw.x, dw.x, fw.x], [rw.y, dw.y, fw.y], [rw.z, dw.z, fw.z]])
     }
 
-    /// Unit world direction of the ray through the centre of pixel `(u, v)`.
+    /// World direction of the ray through the centre of pixel `(u, v)`, unit to within 1e-7.
     #[inline(always)]
     pub fn ray_world(&self, rot: &[[f64; 3]; 3], u: usize, v: usize) -> [f64; 3] {
         let x = (u as f64 + 0.5 - 0.5 * self.width as f64) / self.focal_px;
@@ -56,14 +58,18 @@ impl Camera {
             rot[1][0] * x + rot[1][1] * y + rot[1][2],
             rot[2][0] * x + rot[2][1] * y + rot[2][2],
         ];
-        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        [d[0] / n, d[1] / n, d[2] / n]
+        // The norm in f32 (4× cheaper in lanes): unit to 1e-7, far below what a pixel resolves.
+        let inv_n = f64::from(1.0 / ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) as f32).sqrt());
+        [d[0] * inv_n, d[1] * inv_n, d[2] * inv_n]
     }
 }
 
-/// The unit world rays of one image row, one slice per axis (so that they are built in lanes).
+/// The unit world rays of a run of pixels in one image row, one slice per axis (so that they are
+/// built in lanes).
 #[derive(Clone, Debug, Default)]
 pub struct RayRow {
+    /// Rays filled by the last [`RayRow::fill`].
+    pub len: usize,
     /// World x components.
     pub x: Vec<f64>,
     /// World y components.
@@ -73,35 +79,37 @@ pub struct RayRow {
 }
 
 impl RayRow {
-    /// Room for a row of `width` rays.
-    pub fn new(width: usize) -> Self {
-        Self { x: vec![0.0; width], y: vec![0.0; width], z: vec![0.0; width] }
+    /// Room for runs of up to `capacity` rays.
+    pub fn new(capacity: usize) -> Self {
+        Self { len: 0, x: vec![0.0; capacity], y: vec![0.0; capacity], z: vec![0.0; capacity] }
     }
 
-    /// The rays of row `v` of `camera` under the camera → world rotation `rot`, each bit for bit
-    /// [`Camera::ray_world`], in lanes (AVX2 when the CPU has it).
-    pub fn fill(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize) {
+    /// The rays of pixels `columns` (at most the capacity) of row `v` of `camera` under the camera →
+    /// world rotation `rot`, each bit for bit [`Camera::ray_world`], in lanes (AVX2 when the CPU has
+    /// it).
+    pub fn fill(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize, columns: Range<usize>) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2, checked just above.
-            unsafe { self.fill_avx2(camera, rot, v) };
+            unsafe { self.fill_avx2(camera, rot, v, columns) };
             return;
         }
-        self.fill_generic(camera, rot, v);
+        self.fill_generic(camera, rot, v, columns);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn fill_avx2(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize) {
-        self.fill_generic(camera, rot, v);
+    fn fill_avx2(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize, columns: Range<usize>) {
+        self.fill_generic(camera, rot, v, columns);
     }
 
     #[inline(always)]
-    fn fill_generic(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize) {
-        let n = camera.width.min(self.x.len()).min(self.y.len()).min(self.z.len());
+    fn fill_generic(&mut self, camera: &Camera, rot: &[[f64; 3]; 3], v: usize, columns: Range<usize>) {
+        let n = columns.len().min(self.x.len()).min(self.y.len()).min(self.z.len());
+        self.len = n;
         let (xs, ys, zs) = (&mut self.x[..n], &mut self.y[..n], &mut self.z[..n]);
-        for u in 0..n {
-            [xs[u], ys[u], zs[u]] = camera.ray_world(rot, u, v);
+        for i in 0..n {
+            [xs[i], ys[i], zs[i]] = camera.ray_world(rot, columns.start + i, v);
         }
     }
 }

@@ -9,7 +9,8 @@
 //! for a fraction of the work.
 
 use super::camera::RayRow;
-use super::scene::{Hit, Scene, circle_hit};
+use super::scene::{CircleTerms, Hit, Scene, circle_hit};
+use crate::forest::Tree;
 
 /// Bins over the full circle of horizontal directions (a pixel of the default camera spans 2–3).
 pub const BINS: usize = 4096;
@@ -21,26 +22,68 @@ const BINS_PER_UNIT: f64 = BINS as f64 / 4.0;
 /// A monotonic stand-in for the angle of `(x, y)` around the origin, in [0, 4) (quarter turns),
 /// without trigonometry: continuous around the circle except at the wrap from 4 back to 0.
 #[inline(always)]
-pub fn pseudo_angle(x: f64, y: f64) -> f64 {
+pub fn pseudo_angle<F: Float>(x: F, y: F) -> F {
     let s = x.abs() + y.abs();
-    if s == 0.0 {
-        return 0.0;
+    if s == F::ZERO {
+        return F::ZERO;
     }
     let p = y / s; // in [-1, 1]
-    if x >= 0.0 { if p >= 0.0 { p } else { 4.0 + p } } else { 2.0 - p }
+    if x >= F::ZERO { if p >= F::ZERO { p } else { F::FOUR + p } } else { F::TWO - p }
 }
 
-/// Bin of the horizontal direction `(x, y)`.
+/// The float types [`pseudo_angle`] runs in.
+pub trait Float:
+    Copy + PartialOrd + core::ops::Add<Output = Self> + core::ops::Sub<Output = Self> + core::ops::Div<Output = Self>
+{
+    /// 0.
+    const ZERO: Self;
+    /// 2.
+    const TWO: Self;
+    /// 4.
+    const FOUR: Self;
+    /// `|self|`.
+    fn abs(self) -> Self;
+}
+
+impl Float for f32 {
+    const ZERO: Self = 0.0;
+    const TWO: Self = 2.0;
+    const FOUR: Self = 4.0;
+    #[inline(always)]
+    fn abs(self) -> Self {
+        f32::abs(self)
+    }
+}
+
+impl Float for f64 {
+    const ZERO: Self = 0.0;
+    const TWO: Self = 2.0;
+    const FOUR: Self = 4.0;
+    #[inline(always)]
+    fn abs(self) -> Self {
+        f64::abs(self)
+    }
+}
+
+/// Bin of the horizontal direction `(x, y)`, from the pseudo-angle in f32 (4× cheaper in lanes; its
+/// error, under 1e-3 bin, is well inside the bins of margin the fan leaves around each tree).
 #[inline(always)]
 fn bin_of(x: f64, y: f64) -> usize {
-    ((pseudo_angle(x, y) * BINS_PER_UNIT) as usize).min(BINS - 1)
+    ((pseudo_angle(x as f32, y as f32) * BINS_PER_UNIT as f32) as usize).min(BINS - 1)
 }
 
-/// The trees each horizontal direction from one optical centre may hit first.
+/// The trees each horizontal direction from one optical centre may hit first. Every per-bin array
+/// has one slot more than [`BINS`]: bin [`VERTICAL`], of rays with no horizontal extent, always empty.
 #[derive(Clone, Debug)]
 pub struct AzimuthFan {
     /// Trees listed per bin; `CAP + 1` marks a bin that overflowed.
     counts: Vec<u8>,
+    /// The nearest listed tree per bin (centre x, y and radius, m, and index), [`NOWHERE`] and
+    /// [`NO_TREE`] for an empty bin: what a ray tests in lanes before any bin with more.
+    first_x_m: Vec<f64>,
+    first_y_m: Vec<f64>,
+    first_radius_m: Vec<f64>,
+    first: Vec<u32>,
     /// `CAP` tree indices per bin.
     entries: Vec<u32>,
     /// Per bin, the horizontal distance beyond which every tree is hidden, m.
@@ -51,8 +94,15 @@ impl AzimuthFan {
     /// Indexes the trees of `scene` that the optical centre `o` (world, m) can see within the scene's
     /// range; trees that contain `o` are never hit (as in [`circle_hit`]) and left out.
     pub fn new(scene: &Scene, o: [f64; 3]) -> Self {
-        let mut fan =
-            Self { counts: vec![0; BINS], entries: vec![0; BINS * CAP], hidden_beyond_m: vec![f64::INFINITY; BINS] };
+        let mut fan = Self {
+            counts: vec![0; BINS + 1],
+            first_x_m: vec![NOWHERE.x_m; BINS + 1],
+            first_y_m: vec![NOWHERE.y_m; BINS + 1],
+            first_radius_m: vec![NOWHERE.radius_m; BINS + 1],
+            first: vec![NO_TREE; BINS + 1],
+            entries: vec![0; BINS * CAP],
+            hidden_beyond_m: vec![f64::INFINITY; BINS],
+        };
         let mut near: Vec<(f64, u32)> = scene
             .trees()
             .iter()
@@ -91,6 +141,10 @@ impl AzimuthFan {
                 continue;
             }
             let n = usize::from(self.counts[bin]);
+            if n == 0 {
+                (self.first_x_m[bin], self.first_y_m[bin], self.first_radius_m[bin]) = (t.x_m, t.y_m, t.radius_m);
+                self.first[bin] = k;
+            }
             if n < CAP {
                 self.entries[bin * CAP + n] = k;
                 self.counts[bin] += 1;
@@ -116,33 +170,63 @@ impl AzimuthFan {
         self.cast_in_bin(scene, o, d, ray_bin(d), t_ground, t_max)
     }
 
-    /// [`AzimuthFan::cast`] of every ray of `rays` into `hits`: the bins and distance limits in lanes
-    /// (AVX2 when the CPU has it), then each ray against its bin's trees.
-    pub fn cast_row(&self, scene: &Scene, o: [f64; 3], rays: &RayRow, scratch: &mut RowCast, hits: &mut [Hit]) {
-        scratch.prepare(scene, o, rays);
-        for (i, hit) in hits.iter_mut().enumerate().take(scratch.bin.len()) {
+    /// For every ray of `rays`, the tree whose surface it meets first (if any, range and heights
+    /// aside: [`crate::render::texture::TexelRow::fill`] applies those), into `row`. In lanes (AVX2
+    /// when the CPU has it): the bins, the distance limits and the test against each bin's nearest
+    /// tree; then, one by one, the rays whose bins list more trees.
+    pub fn nearest_row(&self, scene: &Scene, o: [f64; 3], rays: &RayRow, row: &mut RowCast) {
+        row.prepare(self, scene, o, rays);
+        let trees = scene.trees();
+        for i in 0..rays.len.min(row.bin.len()) {
+            let bin = row.bin[i] as usize;
+            let n = usize::from(self.counts[bin]);
+            if n < 2 {
+                continue;
+            }
             let d = [rays.x[i], rays.y[i], rays.z[i]];
-            *hit = self.cast_in_bin(scene, o, d, scratch.bin[i], scratch.t_ground[i], scratch.t_max[i]);
+            let nearest = if n > CAP {
+                match scene.trees_along(o, d, row.t_max[i]) {
+                    Some(Hit::Tree { index, .. }) => Some(index),
+                    _ => None,
+                }
+            } else {
+                self.nearest_of(trees, &self.entries[bin * CAP..bin * CAP + n], o, d)
+            };
+            let (k, t) = match nearest {
+                Some(k) => (k, trees[k as usize]),
+                None => (NO_TREE, NOWHERE),
+            };
+            (row.tree[i], row.tree_x_m[i], row.tree_y_m[i], row.tree_radius_m[i]) = (k, t.x_m, t.y_m, t.radius_m);
         }
+    }
+
+    /// The tree of `candidates` that the ray meets first, if any.
+    #[inline(always)]
+    fn nearest_of(&self, trees: &[Tree], candidates: &[u32], o: [f64; 3], d: [f64; 3]) -> Option<u32> {
+        let mut best: Option<(f64, u32)> = None;
+        for &k in candidates {
+            if let Some(t) = circle_hit(o, d, &trees[k as usize])
+                && best.is_none_or(|(b, _)| t < b)
+            {
+                best = Some((t, k));
+            }
+        }
+        best.map(|(_, k)| k)
     }
 
     #[inline(always)]
     fn cast_in_bin(&self, scene: &Scene, o: [f64; 3], d: [f64; 3], bin: u32, t_ground: f64, t_max: f64) -> Hit {
-        if bin != VERTICAL {
+        if bin as usize != VERTICAL {
             let bin = bin as usize;
             let n = usize::from(self.counts[bin]);
             let tree = if n > CAP {
                 scene.trees_along(o, d, t_max)
             } else {
-                let mut best: Option<(f64, u32)> = None;
-                for &k in &self.entries[bin * CAP..bin * CAP + n] {
-                    if let Some(t) = circle_hit(o, d, &scene.trees()[k as usize])
-                        && best.is_none_or(|(b, _)| t < b)
-                    {
-                        best = Some((t, k));
-                    }
-                }
-                best.filter(|&(t, _)| t < t_max).map(|(t, index)| Hit::Tree { t, index })
+                let trees = scene.trees();
+                self.nearest_of(trees, &self.entries[bin * CAP..bin * CAP + n], o, d)
+                    .and_then(|k| circle_hit(o, d, &trees[k as usize]).map(|t| (t, k)))
+                    .filter(|&(t, _)| t < t_max)
+                    .map(|(t, index)| Hit::Tree { t, index })
             };
             if let Some(hit) = tree {
                 return hit;
@@ -153,52 +237,94 @@ impl AzimuthFan {
 }
 
 /// The bin of a ray with no horizontal extent, which meets no tree.
-const VERTICAL: u32 = u32::MAX;
+const VERTICAL: usize = BINS;
 
 /// The bin of the unit ray `d`, or [`VERTICAL`].
 #[inline(always)]
 fn ray_bin(d: [f64; 3]) -> u32 {
-    if d[0] * d[0] + d[1] * d[1] > 1e-24 { bin_of(d[0], d[1]) as u32 } else { VERTICAL }
+    (if d[0] * d[0] + d[1] * d[1] > 1e-24 { bin_of(d[0], d[1]) } else { VERTICAL }) as u32
 }
 
-/// Per-row scratch of [`AzimuthFan::cast_row`]: each ray's bin and distance limits.
+/// The tree index of a ray that meets none.
+pub const NO_TREE: u32 = u32::MAX;
+/// The stand-in circle of a ray that meets no tree (its terms are computed in lanes, then ignored).
+const NOWHERE: Tree = Tree { x_m: 0.0, y_m: 0.0, radius_m: 0.0 };
+
+/// One row of rays against the fan ([`AzimuthFan::nearest_row`]): each ray's bin, distance limits
+/// and the tree it meets first.
 #[derive(Clone, Debug, Default)]
 pub struct RowCast {
     bin: Vec<u32>,
-    t_ground: Vec<f64>,
-    t_max: Vec<f64>,
+    /// Distance to the ground along each ray (infinite if it never gets there), m.
+    pub(crate) t_ground: Vec<f64>,
+    /// Distance within which a tree hit counts along each ray, m.
+    pub(crate) t_max: Vec<f64>,
+    /// The tree each ray meets first, or [`NO_TREE`].
+    pub(crate) tree: Vec<u32>,
+    /// That tree's centre x (world), m.
+    pub(crate) tree_x_m: Vec<f64>,
+    /// That tree's centre y (world), m.
+    pub(crate) tree_y_m: Vec<f64>,
+    /// That tree's radius, m.
+    pub(crate) tree_radius_m: Vec<f64>,
 }
 
 impl RowCast {
-    /// Room for rows of `width` rays.
+    /// Room for runs of up to `width` rays.
     pub fn new(width: usize) -> Self {
-        Self { bin: vec![0; width], t_ground: vec![0.0; width], t_max: vec![0.0; width] }
+        Self {
+            bin: vec![0; width],
+            t_ground: vec![0.0; width],
+            t_max: vec![0.0; width],
+            tree: vec![NO_TREE; width],
+            tree_x_m: vec![0.0; width],
+            tree_y_m: vec![0.0; width],
+            tree_radius_m: vec![0.0; width],
+        }
     }
 
-    fn prepare(&mut self, scene: &Scene, o: [f64; 3], rays: &RayRow) {
+    fn prepare(&mut self, fan: &AzimuthFan, scene: &Scene, o: [f64; 3], rays: &RayRow) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2, checked just above.
-            unsafe { self.prepare_avx2(scene, o, rays) };
+            unsafe { self.prepare_avx2(fan, scene, o, rays) };
             return;
         }
-        self.prepare_generic(scene, o, rays);
+        self.prepare_generic(fan, scene, o, rays);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn prepare_avx2(&mut self, scene: &Scene, o: [f64; 3], rays: &RayRow) {
-        self.prepare_generic(scene, o, rays);
+    fn prepare_avx2(&mut self, fan: &AzimuthFan, scene: &Scene, o: [f64; 3], rays: &RayRow) {
+        self.prepare_generic(fan, scene, o, rays);
     }
 
+    /// Each ray's bin and limits, and the test against its bin's nearest tree, in lanes.
     #[inline(always)]
-    fn prepare_generic(&mut self, scene: &Scene, o: [f64; 3], rays: &RayRow) {
-        let n = self.bin.len().min(self.t_ground.len()).min(self.t_max.len()).min(rays.x.len());
+    fn prepare_generic(&mut self, fan: &AzimuthFan, scene: &Scene, o: [f64; 3], rays: &RayRow) {
+        let n = rays.len.min(self.bin.len()).min(rays.x.len());
+        // Every slice cut to its length, so the loop has no bounds checks and runs in lanes.
         let (xs, ys, zs) = (&rays.x[..n], &rays.y[..n], &rays.z[..n]);
+        let (bins, t_ground, t_max) = (&mut self.bin[..n], &mut self.t_ground[..n], &mut self.t_max[..n]);
+        let (tree, tree_x, tree_y, tree_r) =
+            (&mut self.tree[..n], &mut self.tree_x_m[..n], &mut self.tree_y_m[..n], &mut self.tree_radius_m[..n]);
+        let (first, fx, fy, fr) =
+            (&fan.first[..=BINS], &fan.first_x_m[..=BINS], &fan.first_y_m[..=BINS], &fan.first_radius_m[..=BINS]);
         for i in 0..n {
             let d = [xs[i], ys[i], zs[i]];
-            self.bin[i] = ray_bin(d);
-            (self.t_ground[i], self.t_max[i]) = scene.ray_limits(o, d);
+            bins[i] = ray_bin(d);
+            (t_ground[i], t_max[i]) = scene.ray_limits(o, d);
+        }
+        // The bins' nearest trees, copied out one by one (lanes would need gathers)…
+        for i in 0..n {
+            let b = (bins[i] as usize).min(BINS);
+            (tree[i], tree_x[i], tree_y[i], tree_r[i]) = (first[b], fx[b], fy[b], fr[b]);
+        }
+        // … and tested in lanes.
+        for i in 0..n {
+            let d = [xs[i], ys[i], zs[i]];
+            let mask = u32::from(CircleTerms::new(o, d, tree_x[i], tree_y[i], tree_r[i]).hits()).wrapping_neg();
+            tree[i] = (tree[i] & mask) | (NO_TREE & !mask);
         }
     }
 }

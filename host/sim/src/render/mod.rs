@@ -21,7 +21,10 @@ use crate::dynamics::QuadState;
 use camera::{Camera, RayRow};
 use fan::{AzimuthFan, RowCast};
 use scene::{Hit, Scene};
-use texture::{Texel, TexelRow};
+use texture::TexelRow;
+
+/// Pixels that go through the pipeline's passes together (their scratch stays in the L1 cache).
+const RUN_PX: usize = 64;
 
 /// Frames rendered by this process so far (all threads), so a stage can prove it rendered none.
 static FRAMES_RENDERED: AtomicU64 = AtomicU64::new(0);
@@ -34,7 +37,7 @@ pub fn frames_rendered() -> u64 {
 /// Renders `quad`'s camera view of `scene` into `intensity` (row-major, `width × height`, values in
 /// [0, 1]) and, when given, the depth along each ray (m; `f32::INFINITY` for sky) into `depth_m`.
 ///
-/// Row by row: the rays in lanes, each ray's first hit from the frame's [`AzimuthFan`], then the
+/// Row by row, in runs of [`RUN_PX`] pixels: the rays in lanes, each ray's first hit from the frame's [`AzimuthFan`], then the
 /// texels shaded in lanes.
 pub fn render(
     camera: &Camera,
@@ -49,22 +52,21 @@ pub fn render(
     let w = camera.width;
     let depth_rows = depth_m.map(|d| d.par_chunks_mut(w));
     let rows = intensity.par_chunks_mut(w).enumerate();
-    let scratch = || (RayRow::new(w), RowCast::new(w), vec![Hit::Sky; w], TexelRow::new(w));
-    let row = |(rays, cast, hits, texels): &mut (RayRow, RowCast, Vec<Hit>, TexelRow),
+    let scratch = || (RayRow::new(RUN_PX), RowCast::new(RUN_PX), TexelRow::new(RUN_PX));
+    let row = |(rays, cast, texels): &mut (RayRow, RowCast, TexelRow),
                v: usize,
                out: &mut [f32],
-               depth: Option<&mut [f32]>| {
-        rays.fill(camera, &rot, v);
-        fan.cast_row(scene, origin, rays, cast, hits);
-        for (u, hit) in hits.iter().enumerate() {
-            texels.set(u, Texel::of_hit(scene, origin, [rays.x[u], rays.y[u], rays.z[u]], hit));
-        }
-        if let Some(d) = depth {
-            for (d, hit) in d.iter_mut().zip(hits.iter()) {
-                *d = hit.distance_m() as f32;
+               mut depth: Option<&mut [f32]>| {
+        for u0 in (0..w).step_by(RUN_PX) {
+            let columns = u0..(u0 + RUN_PX).min(w);
+            rays.fill(camera, &rot, v, columns.clone());
+            fan.nearest_row(scene, origin, rays, cast);
+            texels.fill(scene, origin, rays, cast);
+            texels.shade(&mut out[columns.clone()]);
+            if let Some(d) = depth.as_deref_mut() {
+                d[columns.clone()].copy_from_slice(&texels.depth_m[..columns.len()]);
             }
         }
-        texels.shade(out);
     };
     match depth_rows {
         Some(depth) => rows.zip(depth).for_each_init(scratch, |s, ((v, out), d)| row(s, v, out, Some(d))),

@@ -122,8 +122,9 @@ impl Scene {
     /// which a tree hit counts: before the ground, the tree tops and the range.
     #[inline(always)]
     pub(crate) fn ray_limits(&self, o: [f64; 3], d: [f64; 3]) -> (f64, f64) {
-        let t_ground = if d[2] < 0.0 && o[2] > 0.0 { -o[2] / d[2] } else { f64::INFINITY };
-        let t_top = if d[2] > 0.0 { ((self.tree_height_m - o[2]) / d[2]).max(0.0) } else { f64::INFINITY };
+        let inv_dz = 1.0 / d[2];
+        let t_ground = if d[2] < 0.0 && o[2] > 0.0 { -o[2] * inv_dz } else { f64::INFINITY };
+        let t_top = if d[2] > 0.0 { ((self.tree_height_m - o[2]) * inv_dz).max(0.0) } else { f64::INFINITY };
         (t_ground, t_ground.min(t_top).min(self.max_range_m))
     }
 
@@ -194,13 +195,40 @@ impl Scene {
 /// (in the horizontal plane); `None` when it misses or starts inside.
 #[inline]
 pub fn circle_hit(o: [f64; 3], d: [f64; 3], tree: &Tree) -> Option<f64> {
-    let (ox, oy) = (o[0] - tree.x_m, o[1] - tree.y_m);
-    let a = d[0] * d[0] + d[1] * d[1];
-    let b = ox * d[0] + oy * d[1];
-    let c = ox * ox + oy * oy - tree.radius_m * tree.radius_m;
-    if c <= 0.0 || b >= 0.0 {
-        return None;
+    let terms = CircleTerms::new(o, d, tree.x_m, tree.y_m, tree.radius_m);
+    terms.hits().then(|| terms.t())
+}
+
+/// The terms of the ray–circle quadratic `a·t² + 2b·t + c = 0` in the horizontal plane, split out
+/// so that the row pipeline computes the same bits in lanes.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct CircleTerms {
+    a: f64,
+    b: f64,
+    c: f64,
+    disc: f64,
+}
+
+impl CircleTerms {
+    /// The terms for the ray `o + t·d` and the circle of radius `r` about `(x, y)`.
+    #[inline(always)]
+    pub(crate) fn new(o: [f64; 3], d: [f64; 3], x: f64, y: f64, r: f64) -> Self {
+        let (ox, oy) = (o[0] - x, o[1] - y);
+        let a = d[0] * d[0] + d[1] * d[1];
+        let b = ox * d[0] + oy * d[1];
+        let c = ox * ox + oy * oy - r * r;
+        Self { a, b, c, disc: b * b - a * c }
     }
-    let disc = b * b - a * c;
-    (disc >= 0.0).then(|| (-b - disc.sqrt()) / a)
+
+    /// Whether the ray starts outside the circle and meets it ahead.
+    #[inline(always)]
+    pub(crate) fn hits(&self) -> bool {
+        self.c > 0.0 && self.b < 0.0 && self.disc >= 0.0
+    }
+
+    /// The distance to the first intersection (meaningful when [`CircleTerms::hits`]).
+    #[inline(always)]
+    pub(crate) fn t(&self) -> f64 {
+        (-self.b - self.disc.sqrt()) / self.a
+    }
 }

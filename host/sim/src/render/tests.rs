@@ -125,7 +125,7 @@ fn rows_in_lanes_are_bit_for_bit_the_per_pixel_rays_and_texels() {
     let mut texels = TexelRow::new(cam.width);
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4);
     for v in 0..cam.height {
-        rays.fill(&cam, &rot, v);
+        rays.fill(&cam, &rot, v, 0..cam.width);
         let mut want = Vec::new();
         for u in 0..cam.width {
             assert_eq!([rays.x[u], rays.y[u], rays.z[u]], cam.ray_world(&rot, u, v));
@@ -148,6 +148,41 @@ fn rows_in_lanes_are_bit_for_bit_the_per_pixel_rays_and_texels() {
         );
         assert!(want.iter().all(|x| (0.0..=1.0).contains(x)));
     }
+}
+
+#[test]
+fn a_frame_is_bit_for_bit_the_per_pixel_reference_on_the_grid_traversal() {
+    use super::texture::Texel;
+    use rand::{Rng, SeedableRng};
+    let world = WorldConfig::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+    let forest = Forest::generate(&world, 0.12, [50.0, 50.0], &mut rng);
+    let mut scene = Scene::new(&forest, 4.0, 150.0, 0x1234_5678_9ABC);
+    scene.texture_scale = 1.3;
+    let cam = Camera::new(96, 72, 110.0, 20.0, [0.08, 0.01, 0.03]);
+    let (mut img, mut depth) = (vec![0.0f32; 96 * 72], vec![0.0f32; 96 * 72]);
+    let mut tree_pixels = 0;
+    for _ in 0..12 {
+        let mut q = pose(rng.random_range(0.0..100.0), rng.random_range(0.0..100.0), rng.random_range(0.3..8.0), 0.0);
+        // Any attitude, looking straight up or down included.
+        q.att_world_body =
+            Quat::new(rng.random(), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random())
+                .normalized();
+        render(&cam, &scene, &q, &mut img, Some(&mut depth));
+        let (o, rot) = cam.pose(&q);
+        for v in 0..cam.height {
+            for u in 0..cam.width {
+                let d = cam.ray_world(&rot, u, v);
+                let hit = scene.cast(o, d);
+                let i = v * cam.width + u;
+                let want = Texel::of_hit(&scene, o, d, &hit).intensity();
+                assert_eq!(img[i].to_bits(), want.to_bits(), "pixel ({u}, {v}) of {q:?}: {hit:?}");
+                assert_eq!(depth[i].to_bits(), (hit.distance_m() as f32).to_bits(), "depth ({u}, {v}) of {q:?}");
+                tree_pixels += usize::from(matches!(hit, Hit::Tree { .. }));
+            }
+        }
+    }
+    assert!(tree_pixels > 10_000, "trees in view ({tree_pixels} pixels)");
 }
 
 #[test]
