@@ -9,11 +9,12 @@
 //! for a fraction of the work.
 
 use super::camera::RayRow;
+use super::integral_f32_to_i32;
 use super::scene::{CircleTerms, Hit, Scene, circle_hit};
 use crate::forest::Tree;
 
 /// Bins over the full circle of horizontal directions (a pixel of the default camera spans 2–3).
-pub const BINS: usize = 4096;
+pub const BINS: usize = 8192;
 /// Trees listed per bin; a bin that needs more falls back to the grid traversal.
 const CAP: usize = 6;
 /// Bins per unit of pseudo-angle (the circle is 4 units).
@@ -69,7 +70,8 @@ impl Float for f64 {
 /// error, under 1e-3 bin, is well inside the bins of margin the fan leaves around each tree).
 #[inline(always)]
 fn bin_of(x: f64, y: f64) -> usize {
-    ((pseudo_angle(x as f32, y as f32) * BINS_PER_UNIT as f32) as usize).min(BINS - 1)
+    let bin = integral_f32_to_i32((pseudo_angle(x as f32, y as f32) * BINS_PER_UNIT as f32).floor());
+    (bin.max(0) as usize).min(BINS - 1)
 }
 
 /// The trees each horizontal direction from one optical centre may hit first. Every per-bin array
@@ -157,9 +159,10 @@ impl AzimuthFan {
         }
     }
 
-    /// Bins whose trees did not fit and that fall back to the grid traversal.
-    pub fn overflowing_bins(&self) -> usize {
-        self.counts.iter().filter(|&&n| usize::from(n) > CAP).count()
+    /// Whether the bin of the unit ray `d` listed too many trees and falls back to the grid traversal.
+    #[cfg(test)]
+    pub(crate) fn overflows_at(&self, d: [f64; 3]) -> bool {
+        usize::from(self.counts[ray_bin(d) as usize]) > CAP
     }
 
     /// First hit of the unit ray `o + t·d` (the `o` the fan was built for), exactly as

@@ -26,6 +26,15 @@ use texture::TexelRow;
 /// Pixels that go through the pipeline's passes together (their scratch stays in the L1 cache).
 const RUN_PX: usize = 64;
 
+/// `x` (an integer-valued f32 of magnitude below 2²²) as an i32, by the float's bits: unlike `as`,
+/// whose saturation the compiler cannot do in lanes, this runs in lanes. Values outside that range
+/// (and NaN) give some integer, never undefined behaviour.
+#[inline(always)]
+pub(crate) fn integral_f32_to_i32(x: f32) -> i32 {
+    const SHIFT: f32 = 12_582_912.0; // 1.5 · 2²³: the sum's low mantissa bits are the integer
+    ((x + SHIFT).to_bits() as i32).wrapping_sub(SHIFT.to_bits() as i32)
+}
+
 /// Frames rendered by this process so far (all threads), so a stage can prove it rendered none.
 static FRAMES_RENDERED: AtomicU64 = AtomicU64::new(0);
 

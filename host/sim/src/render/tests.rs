@@ -87,18 +87,33 @@ fn azimuth_fan_finds_the_same_hits_as_the_grid_traversal() {
     use rand::{Rng, SeedableRng};
     let world = WorldConfig::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-    let (mut trees, mut overflowing) = (0, 0);
-    // Sparse to very dense forests (the densest overflow some bins into the grid fallback).
-    for density in [0.02, 0.08, 0.6] {
-        let forest = Forest::generate(&world, density, [50.0, 50.0], &mut rng);
-        let scene = Scene::new(&forest, 4.0, 150.0, 1);
-        for _ in 0..40 {
-            let o = [rng.random_range(-5.0..105.0), rng.random_range(-5.0..105.0), rng.random_range(0.2..6.0)];
+    let (mut trees, mut in_overflowing_bins) = (0, 0);
+    // Sparse and dense forests, and rows of thin poles behind each other (silhouettes narrower
+    // than a bin, so none hides the next: looking along a row, the bins overflow into the grid
+    // fallback).
+    let poles: Vec<Tree> = (0..400)
+        .map(|k| Tree { x_m: 5.0 + 0.25 * f64::from(k % 100), y_m: 12.5 * f64::from(k / 100 + 1), radius_m: 0.001 })
+        .collect();
+    let forests = [
+        Forest::generate(&world, 0.02, [50.0, 50.0], &mut rng),
+        Forest::generate(&world, 0.3, [50.0, 50.0], &mut rng),
+        Forest::from_trees(&world, poles),
+    ];
+    for (f, forest) in forests.iter().enumerate() {
+        let scene = Scene::new(forest, 4.0, 150.0, 1);
+        for j in 0..40 {
+            let o = if f == 2 {
+                [rng.random_range(0.0..4.0), 12.5 * f64::from(j % 4 + 1) + rng.random_range(-1e-4..1e-4), 2.0]
+            } else {
+                [rng.random_range(-5.0..105.0), rng.random_range(-5.0..105.0), rng.random_range(0.2..6.0)]
+            };
             let fan = super::fan::AzimuthFan::new(&scene, o);
-            overflowing += fan.overflowing_bins();
             for i in 0..2000 {
-                // Every tenth ray exactly along an axis or a diagonal (bin and quadrant edges).
-                let a: f64 = if i % 10 == 0 {
+                // Along the poles' row; else every tenth ray exactly along an axis or a diagonal
+                // (bin and quadrant edges), the rest anywhere.
+                let a: f64 = if f == 2 {
+                    rng.random_range(-2e-3..2e-3)
+                } else if i % 10 == 0 {
                     f64::from(i / 10 % 8) * core::f64::consts::FRAC_PI_4
                 } else {
                     rng.random_range(-3.2..3.2)
@@ -108,10 +123,12 @@ fn azimuth_fan_finds_the_same_hits_as_the_grid_traversal() {
                 let (got, want) = (fan.cast(&scene, o, d), scene.cast(o, d));
                 assert_eq!(got, want, "{o:?} {d:?}");
                 trees += usize::from(matches!(want, Hit::Tree { .. }));
+                in_overflowing_bins += usize::from(fan.overflows_at(d));
             }
         }
     }
-    assert!(trees > 50_000 && overflowing > 0, "the rays hit trees ({trees}) and some bins overflow ({overflowing})");
+    assert!(trees > 50_000, "the rays hit trees ({trees})");
+    assert!(in_overflowing_bins > 1000, "rays in overflowing bins ({in_overflowing_bins})");
 }
 
 #[test]
@@ -156,18 +173,28 @@ fn a_frame_is_bit_for_bit_the_per_pixel_reference_on_the_grid_traversal() {
     use rand::{Rng, SeedableRng};
     let world = WorldConfig::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
-    let forest = Forest::generate(&world, 0.12, [50.0, 50.0], &mut rng);
-    let mut scene = Scene::new(&forest, 4.0, 150.0, 0x1234_5678_9ABC);
+    // A forest, plus a row of thin poles along x at y = 30 m that the last poses look down (so
+    // that pixels go through the fan's overflow fallback too).
+    let mut trees = Forest::generate(&world, 0.12, [50.0, 50.0], &mut rng).trees().to_vec();
+    trees.extend((0..100).map(|k| Tree { x_m: 40.0 + 0.25 * f64::from(k), y_m: 30.0, radius_m: 1e-5 }));
+    let mut scene = Scene::new(&Forest::from_trees(&world, trees), 4.0, 150.0, 0x1234_5678_9ABC);
     scene.texture_scale = 1.3;
-    let cam = Camera::new(96, 72, 110.0, 20.0, [0.08, 0.01, 0.03]);
-    let (mut img, mut depth) = (vec![0.0f32; 96 * 72], vec![0.0f32; 96 * 72]);
     let mut tree_pixels = 0;
-    for _ in 0..12 {
-        let mut q = pose(rng.random_range(0.0..100.0), rng.random_range(0.0..100.0), rng.random_range(0.3..8.0), 0.0);
-        // Any attitude, looking straight up or down included.
-        q.att_world_body =
-            Quat::new(rng.random(), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random())
-                .normalized();
+    for k in 0..14 {
+        // An odd width for the last poses, so that the centre column looks exactly down the poles.
+        let cam = Camera::new(96 + usize::from(k >= 12), 72, 110.0, 20.0, [0.08, 0.01, 0.03]);
+        let (mut img, mut depth) = (vec![0.0f32; cam.width * 72], vec![0.0f32; cam.width * 72]);
+        let q = if k < 12 {
+            // Any attitude, looking straight up or down included.
+            let mut q =
+                pose(rng.random_range(0.0..100.0), rng.random_range(0.0..100.0), rng.random_range(0.3..8.0), 0.0);
+            q.att_world_body =
+                Quat::new(rng.random(), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random())
+                    .normalized();
+            q
+        } else {
+            pose(39.0, 30.0 - 0.01 + 1e-4 * f64::from(k - 12), 2.0, 0.0)
+        };
         render(&cam, &scene, &q, &mut img, Some(&mut depth));
         let (o, rot) = cam.pose(&q);
         for v in 0..cam.height {
@@ -180,6 +207,13 @@ fn a_frame_is_bit_for_bit_the_per_pixel_reference_on_the_grid_traversal() {
                 assert_eq!(depth[i].to_bits(), (hit.distance_m() as f32).to_bits(), "depth ({u}, {v}) of {q:?}");
                 tree_pixels += usize::from(matches!(hit, Hit::Tree { .. }));
             }
+        }
+        if k >= 12 {
+            let fan = super::fan::AzimuthFan::new(&scene, o);
+            let overflowing = (0..cam.height * cam.width)
+                .filter(|i| fan.overflows_at(cam.ray_world(&rot, i % cam.width, i / cam.width)))
+                .count();
+            assert!(overflowing > 50, "pixels looking down the row of poles overflow their bins ({overflowing})");
         }
     }
     assert!(tree_pixels > 10_000, "trees in view ({tree_pixels} pixels)");
@@ -250,4 +284,12 @@ fn three_band_map_of_a_tree_ahead_matches_the_teacher_map() {
     let mut teacher = vec![0.0; 10];
     crate::distance_map::scan(&forest, &crate::config::SensorConfig::default(), 50.0, 50.0, 0.0, &mut teacher).unwrap();
     assert!((teacher[4] - (dist - r)).abs() < 1e-9 && (teacher[5] - (dist - r)).abs() < 1e-9);
+}
+
+#[test]
+fn integral_floats_convert_to_the_same_integers_as_a_cast() {
+    let limit = 1 << 22;
+    for x in (-limit + 1..limit).step_by(997).chain([-limit + 1, -1, 0, 1, limit - 1]) {
+        assert_eq!(super::integral_f32_to_i32(x as f32), x);
+    }
 }

@@ -10,6 +10,7 @@
 use super::camera::RayRow;
 use super::fan::pseudo_angle;
 use super::fan::{NO_TREE, RowCast};
+use super::integral_f32_to_i32;
 use super::scene::{CircleTerms, Hit, Scene};
 
 /// Lattice hash in [0, 1) of the point whose coordinates were premixed by [`mix_x`] and [`mix_y`]:
@@ -35,7 +36,8 @@ const MIX_Y: u32 = 0x85EB_CA77;
 #[inline(always)]
 fn noise(x: f32, y: f32, seed: u32) -> f32 {
     let (fx, fy) = (x.floor(), y.floor());
-    let (mx0, my0) = ((fx as i32 as u32).wrapping_mul(MIX_X), (fy as i32 as u32).wrapping_mul(MIX_Y));
+    let (ix, iy) = (integral_f32_to_i32(fx) as u32, integral_f32_to_i32(fy) as u32);
+    let (mx0, my0) = (ix.wrapping_mul(MIX_X), iy.wrapping_mul(MIX_Y));
     let (mx1, my1) = (mx0.wrapping_add(MIX_X), my0.wrapping_add(MIX_Y));
     let (tx, ty) = (x - fx, y - fy);
     let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
