@@ -51,8 +51,9 @@ impl Camera {
     /// World direction of the ray through the centre of pixel `(u, v)`, unit to within 1e-7.
     #[inline(always)]
     pub fn ray_world(&self, rot: &[[f64; 3]; 3], u: usize, v: usize) -> [f64; 3] {
-        let x = (u as f64 + 0.5 - 0.5 * self.width as f64) / self.focal_px;
-        let y = (v as f64 + 0.5 - 0.5 * self.height as f64) / self.focal_px;
+        let per_px = 1.0 / self.focal_px;
+        let x = (u as f64 + 0.5 - 0.5 * self.width as f64) * per_px;
+        let y = (v as f64 + 0.5 - 0.5 * self.height as f64) * per_px;
         let d = [
             rot[0][0] * x + rot[0][1] * y + rot[0][2],
             rot[1][0] * x + rot[1][1] * y + rot[1][2],

@@ -23,8 +23,9 @@ use fan::{AzimuthFan, RowCast};
 use scene::{Hit, Scene};
 use texture::TexelRow;
 
-/// Pixels that go through the pipeline's passes together (their scratch stays in the L1 cache).
-const RUN_PX: usize = 64;
+/// Pixels that go through the pipeline's passes together: enough to amortise each pass's set-up,
+/// few enough that their scratch (≈ 90 B a pixel) stays in the L1 and L2 caches.
+const RUN_PX: usize = 640;
 
 /// `x` (an integer-valued f32 of magnitude below 2²²) as an i32, by the float's bits: unlike `as`,
 /// whose saturation the compiler cannot do in lanes, this runs in lanes. Values outside that range
