@@ -84,6 +84,27 @@ pub fn render(
     }
 }
 
+/// The reference for [`render`]: the same frame one pixel at a time, each ray walked through the
+/// scene's grid ([`Scene::cast`]) and shaded alone, on the calling thread. [`render`] gives the same
+/// bits; this is what its tests and `evpilot bench render` compare it with.
+pub fn render_per_pixel(
+    camera: &Camera,
+    scene: &Scene,
+    quad: &QuadState<f64>,
+    intensity: &mut [f32],
+    mut depth_m: Option<&mut [f32]>,
+) {
+    let (origin, rot) = camera.pose(quad);
+    for (i, px) in intensity.iter_mut().enumerate().take(camera.width * camera.height) {
+        let dir = camera.ray_world(&rot, i % camera.width, i / camera.width);
+        let hit = scene.cast(origin, dir);
+        *px = texture::Texel::of_hit(scene, origin, dir, &hit).intensity();
+        if let Some(d) = depth_m.as_deref_mut() {
+            d[i] = hit.distance_m() as f32;
+        }
+    }
+}
+
 /// The pose a fraction `s ∈ [0, 1]` of the way from `a` to `b` (position lerp, attitude nlerp), for
 /// rendering several frames inside one control step.
 pub fn pose_between(a: &QuadState<f64>, b: &QuadState<f64>, s: f64) -> QuadState<f64> {

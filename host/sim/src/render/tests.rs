@@ -169,7 +169,6 @@ fn rows_in_lanes_are_bit_for_bit_the_per_pixel_rays_and_texels() {
 
 #[test]
 fn a_frame_is_bit_for_bit_the_per_pixel_reference_on_the_grid_traversal() {
-    use super::texture::Texel;
     use rand::{Rng, SeedableRng};
     let world = WorldConfig::default();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
@@ -196,15 +195,16 @@ fn a_frame_is_bit_for_bit_the_per_pixel_reference_on_the_grid_traversal() {
             pose(39.0, 30.0 - 0.01 + 1e-4 * f64::from(k - 12), 2.0, 0.0)
         };
         render(&cam, &scene, &q, &mut img, Some(&mut depth));
+        let (mut want, mut want_depth) = (vec![0.0f32; img.len()], vec![0.0f32; img.len()]);
+        render_per_pixel(&cam, &scene, &q, &mut want, Some(&mut want_depth));
         let (o, rot) = cam.pose(&q);
+        for (i, (&got, &want)) in img.iter().zip(&want).enumerate() {
+            assert_eq!(got.to_bits(), want.to_bits(), "pixel {i} of {q:?}");
+            assert_eq!(depth[i].to_bits(), want_depth[i].to_bits(), "depth {i} of {q:?}");
+        }
         for v in 0..cam.height {
             for u in 0..cam.width {
-                let d = cam.ray_world(&rot, u, v);
-                let hit = scene.cast(o, d);
-                let i = v * cam.width + u;
-                let want = Texel::of_hit(&scene, o, d, &hit).intensity();
-                assert_eq!(img[i].to_bits(), want.to_bits(), "pixel ({u}, {v}) of {q:?}: {hit:?}");
-                assert_eq!(depth[i].to_bits(), (hit.distance_m() as f32).to_bits(), "depth ({u}, {v}) of {q:?}");
+                let hit = scene.cast(o, cam.ray_world(&rot, u, v));
                 tree_pixels += usize::from(matches!(hit, Hit::Tree { .. }));
             }
         }
