@@ -13,15 +13,13 @@ use super::fan::{NO_TREE, RowCast};
 use super::integral_f32_to_i32;
 use super::scene::{CircleTerms, Hit, Scene};
 
-/// Lattice hash in [0, 1) of the point whose coordinates were premixed by [`mix_x`] and [`mix_y`]:
-/// a 32-bit multiply-xorshift finaliser.
+/// Lattice hash in [0, 1) of the point whose coordinates were premixed by [`MIX_X`] and [`MIX_Y`]:
+/// one 32-bit multiply-xorshift round (enough for texture noise: no lattice pattern shows).
 #[inline(always)]
 fn hash(mixed_x: u32, mixed_y: u32, seed: u32) -> f32 {
     let mut h = seed ^ mixed_x ^ mixed_y;
-    h ^= h >> 15;
-    h = h.wrapping_mul(0x2C1B_3C6D);
-    h ^= h >> 12;
-    h = h.wrapping_mul(0x297A_2D39);
+    h ^= h >> 16;
+    h = h.wrapping_mul(0x7FEB_352D);
     h ^= h >> 15;
     (h >> 8) as f32 * (1.0 / 16_777_216.0)
 }
