@@ -64,6 +64,8 @@ pub fn events(args: &BenchEventsArgs) -> Result<()> {
         frames.extend_from_slice(&cur);
     }
     let c = pixel_thresholds(pixels, args.contrast, 0.0, 0)?;
+    // The reference takes one threshold per pixel, shared by all its environments.
+    let c_px = c.to_vec();
     let dt = f64::from(WINDOW_US) / args.frames as f64;
     let times: Vec<f64> = (1..=args.frames).map(|i| i as f64 * dt).collect();
 
@@ -100,7 +102,7 @@ pub fn events(args: &BenchEventsArgs) -> Result<()> {
             let events: Vec<_> = (0..n)
                 .into_par_iter()
                 .map(|_| {
-                    let mut sim = EsimReference::new(w, &c, &c, 0.0, &first, 0.0)?;
+                    let mut sim = EsimReference::new(w, &c_px, &c_px, 0.0, &first, 0.0)?;
                     let mut ev = Vec::new();
                     sim.frames(&frames, &times, &mut ev)?;
                     Ok(ev)

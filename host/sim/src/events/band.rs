@@ -12,11 +12,13 @@
 //! an `evpilot-core` event stack: interval `k` of a window of `K` frames (between frame `k − 1` and
 //! frame `k`) lands in temporal bin `⌊k · bins / K⌋`. This matches the reference's timestamps (floored
 //! to µs) exactly when `K` is a multiple of `bins` and `window_us / K` is a whole number of µs.
-//! Memory: 13 bytes per pixel (plus a few rows of scratch), independent of the number of events.
+//! Memory: 7 bytes per pixel (reference 4, band 2, direction 1; plus a few rows of scratch),
+//! independent of the number of events; 4 more with per-pixel thresholds, and 2 more once a pixel's
+//! band outgrows `i16` (32,767 thresholds from its reference: the storage is widened then, once).
 
 use evpilot_core::event_stack::EventStackSpec;
 
-use super::{EventError, check_frames};
+use super::{EventError, Thresholds, check_frames};
 
 /// `⌊x⌋` without a libm call (the x86-64 baseline has no rounding instruction), saturating at the
 /// `i32` range; bands beyond ±2³¹ thresholds do not occur for finite log intensities.
@@ -26,9 +28,29 @@ fn floor_i32(x: f64) -> i32 {
     t.saturating_sub(i32::from(x < f64::from(t)))
 }
 
-/// `out[i] = ⌊(log[i] − origin[i]) / contrast[i]⌋`, compiled for AVX2 when the CPU has it (the same
+/// A row's contrast thresholds as the lane loops read them: one for all, or one per pixel.
+trait RowContrast: Copy {
+    /// The threshold of pixel `i` of the row.
+    fn at(self, i: usize) -> f32;
+}
+
+impl RowContrast for f32 {
+    #[inline(always)]
+    fn at(self, _: usize) -> f32 {
+        self
+    }
+}
+
+impl RowContrast for &[f32] {
+    #[inline(always)]
+    fn at(self, i: usize) -> f32 {
+        self[i]
+    }
+}
+
+/// `out[i] = ⌊(log[i] − origin[i]) / contrast(i)⌋`, compiled for AVX2 when the CPU has it (the same
 /// IEEE operations, so the same bands either way).
-fn bands_of_row(log: &[f32], origin: &[f32], contrast: &[f32], out: &mut [i32]) {
+fn bands_of_row<C: RowContrast>(log: &[f32], origin: &[f32], contrast: C, out: &mut [i32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, checked just above.
@@ -40,21 +62,66 @@ fn bands_of_row(log: &[f32], origin: &[f32], contrast: &[f32], out: &mut [i32]) 
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn bands_of_row_avx2(log: &[f32], origin: &[f32], contrast: &[f32], out: &mut [i32]) {
+fn bands_of_row_avx2<C: RowContrast>(log: &[f32], origin: &[f32], contrast: C, out: &mut [i32]) {
     bands_of_row_generic(log, origin, contrast, out);
 }
 
 #[inline(always)]
-fn bands_of_row_generic(log: &[f32], origin: &[f32], contrast: &[f32], out: &mut [i32]) {
-    for (((o, &l), &l0), &c) in out.iter_mut().zip(log).zip(origin).zip(contrast) {
-        *o = floor_i32((f64::from(l) - f64::from(l0)) / f64::from(c));
+fn bands_of_row_generic<C: RowContrast>(log: &[f32], origin: &[f32], contrast: C, out: &mut [i32]) {
+    let n = out.len().min(log.len()).min(origin.len());
+    let (out, log, origin) = (&mut out[..n], &log[..n], &origin[..n]);
+    for i in 0..n {
+        out[i] = floor_i32((f64::from(log[i]) - f64::from(origin[i])) / f64::from(contrast.at(i)));
     }
+}
+
+/// A pixel's stored band: `i16` while every band fits (2 bytes a pixel), `i32` once one does not.
+trait BandCell: Copy {
+    /// The band.
+    fn get(self) -> i32;
+    /// `band` stored (the caller knows it fits).
+    fn of(band: i32) -> Self;
+}
+
+impl BandCell for i16 {
+    #[inline(always)]
+    fn get(self) -> i32 {
+        i32::from(self)
+    }
+    #[inline(always)]
+    fn of(band: i32) -> Self {
+        band as i16
+    }
+}
+
+impl BandCell for i32 {
+    #[inline(always)]
+    fn get(self) -> i32 {
+        self
+    }
+    #[inline(always)]
+    fn of(band: i32) -> Self {
+        band
+    }
+}
+
+/// Every pixel's current band, narrow until a band outgrows `i16`, then widened once.
+#[derive(Clone, Debug)]
+enum Bands {
+    Narrow(Vec<i16>),
+    Wide(Vec<i32>),
+}
+
+/// Whether every band of `row` fits an `i16`.
+fn fits_i16(row: &[i32]) -> bool {
+    let (lo, hi) = row.iter().fold((0, 0), |(lo, hi): (i32, i32), &b| (lo.min(b), hi.max(b)));
+    lo >= i32::from(i16::MIN) && hi <= i32::from(i16::MAX)
 }
 
 /// Events per pixel of one row from its new bands: `|Δb| − [direction reversed]` ON or OFF, and the
 /// updated bands and directions (`rising`: 1 up, 0 down). Branch-free so it runs in lanes, compiled
 /// for AVX2 when the CPU has it.
-fn crossings_of_row(new: &[i32], band: &mut [i32], rising: &mut [u8], on: &mut [u32], off: &mut [u32]) {
+fn crossings_of_row<B: BandCell>(new: &[i32], band: &mut [B], rising: &mut [u8], on: &mut [u32], off: &mut [u32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, checked just above.
@@ -66,23 +133,29 @@ fn crossings_of_row(new: &[i32], band: &mut [i32], rising: &mut [u8], on: &mut [
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn crossings_of_row_avx2(new: &[i32], band: &mut [i32], rising: &mut [u8], on: &mut [u32], off: &mut [u32]) {
+fn crossings_of_row_avx2<B: BandCell>(new: &[i32], band: &mut [B], rising: &mut [u8], on: &mut [u32], off: &mut [u32]) {
     crossings_of_row_generic(new, band, rising, on, off);
 }
 
 #[inline(always)]
-fn crossings_of_row_generic(new: &[i32], band: &mut [i32], rising: &mut [u8], on: &mut [u32], off: &mut [u32]) {
+fn crossings_of_row_generic<B: BandCell>(
+    new: &[i32],
+    band: &mut [B],
+    rising: &mut [u8],
+    on: &mut [u32],
+    off: &mut [u32],
+) {
     let n = new.len().min(band.len()).min(rising.len()).min(on.len()).min(off.len());
     let (new, band, rising, on, off) = (&new[..n], &mut band[..n], &mut rising[..n], &mut on[..n], &mut off[..n]);
     for i in 0..n {
-        let delta = new[i].wrapping_sub(band[i]);
+        let delta = new[i].wrapping_sub(band[i].get());
         let up = u32::from(delta > 0);
         let changed = u32::from(delta != 0);
         let reversed = changed & (up ^ u32::from(rising[i]));
         let count = delta.unsigned_abs() - reversed;
         on[i] = count * up;
         off[i] = count * (1 - up);
-        band[i] = new[i];
+        band[i] = B::of(new[i]);
         rising[i] = ((changed & up) | ((1 - changed) & u32::from(rising[i]))) as u8;
     }
 }
@@ -92,9 +165,9 @@ fn crossings_of_row_generic(new: &[i32], band: &mut [i32], rising: &mut [u8], on
 pub struct BandGenerator {
     spec: EventStackSpec,
     width: usize,
-    contrast: Vec<f32>,
+    contrast: Thresholds,
     origin_log: Vec<f32>,
-    band: Vec<i32>,
+    band: Bands,
     rising: Vec<u8>,
     /// Offset `stack column × channels` of each sensor column (`usize::MAX`: past the last column).
     col_offset: Vec<usize>,
@@ -107,7 +180,7 @@ pub struct BandGenerator {
 impl BandGenerator {
     /// A generator whose per-pixel references are `first_log_frame` (`width × height` values), with
     /// per-pixel thresholds `contrast` (log units).
-    pub fn new(spec: EventStackSpec, contrast: Vec<f32>, first_log_frame: &[f32]) -> Result<Self, EventError> {
+    pub fn new(spec: EventStackSpec, contrast: Thresholds, first_log_frame: &[f32]) -> Result<Self, EventError> {
         spec.validate().map_err(|e| EventError::Stack(format!("{e:?}")))?;
         let (w, h) = (usize::from(spec.sensor_width), usize::from(spec.sensor_height));
         let pixels = w * h;
@@ -117,7 +190,7 @@ impl BandGenerator {
         if contrast.len() != pixels {
             return Err(EventError::FrameSize { pixels, got: contrast.len() });
         }
-        if let Some(&c) = contrast.iter().find(|c| !(c.is_finite() && **c > 0.0)) {
+        if let Some(c) = contrast.first_invalid() {
             return Err(EventError::Contrast(f64::from(c)));
         }
         let d = usize::from(spec.downsample);
@@ -128,12 +201,18 @@ impl BandGenerator {
             width: w,
             contrast,
             origin_log: first_log_frame.to_vec(),
-            band: vec![0; pixels],
+            band: Bands::Narrow(vec![0; pixels]),
             rising: vec![1; pixels],
             col_offset,
             row_bands: vec![0; w],
             row_counts: vec![0; 2 * w],
         })
+    }
+
+    /// Whether the bands have been widened to `i32`.
+    #[cfg(test)]
+    pub(crate) fn bands_are_wide(&self) -> bool {
+        matches!(self.band, Bands::Wide(_))
     }
 
     /// Sensor width, px.
@@ -189,10 +268,23 @@ impl BandGenerator {
             let sy = y / d;
             let r = y * w..(y + 1) * w;
             // Pass 1, vectorised: the new band of every pixel of the row.
-            bands_of_row(row, &self.origin_log[r.clone()], &self.contrast[r.clone()], &mut self.row_bands);
+            let origin = &self.origin_log[r.clone()];
+            match &self.contrast {
+                Thresholds::Uniform { contrast, .. } => bands_of_row(row, origin, *contrast, &mut self.row_bands),
+                Thresholds::PerPixel(c) => bands_of_row(row, origin, &c[r.clone()], &mut self.row_bands),
+            }
+            if let Bands::Narrow(b) = &self.band
+                && !fits_i16(&self.row_bands)
+            {
+                self.band = Bands::Wide(b.iter().map(|&b| i32::from(b)).collect());
+            }
             // Pass 2, vectorised: crossings per pixel and polarity, and the direction memory.
             let (on, off) = self.row_counts.split_at_mut(w);
-            crossings_of_row(&self.row_bands, &mut self.band[r.clone()], &mut self.rising[r], on, off);
+            let rising = &mut self.rising[r.clone()];
+            match &mut self.band {
+                Bands::Narrow(b) => crossings_of_row(&self.row_bands, &mut b[r], rising, on, off),
+                Bands::Wide(b) => crossings_of_row(&self.row_bands, &mut b[r], rising, on, off),
+            }
             // Pass 3: one add per polarity for each group of `d` pixels sharing a stack pixel.
             // Out-of-stack rows and columns saturate the index past the buffer: nothing is written.
             let row_base = if sy < stack_h { sy * stack_w * chans } else { usize::MAX };

@@ -12,7 +12,7 @@ use evpilot_core::event_stack::{Event, EventStackSpec};
 use super::band::BandGenerator;
 use super::esim::EsimReference;
 use super::noise::NoiseModel;
-use super::{EventError, pixel_thresholds};
+use super::{EventError, Thresholds, pixel_thresholds};
 
 /// Offset added to intensities before the logarithm (ESIM's `log_eps`).
 pub const LOG_EPS: f32 = 1e-3;
@@ -113,7 +113,7 @@ pub struct Prepared<'a> {
     video: Video<'a>,
     frames: usize,
     logs: Vec<f32>,
-    contrast: Vec<f32>,
+    contrast: Thresholds,
 }
 
 /// Checks `video` and computes its log frames and `opts`' thresholds.
@@ -151,8 +151,8 @@ impl Prepared<'_> {
     pub fn events(&self, opts: &ConvertOptions) -> Result<Vec<Event>, EventError> {
         let (video, pixels) = (&self.video, self.video.width * self.video.height);
         let t0 = video.times_us[0] as f64;
-        let c = &self.contrast;
-        let mut sim = EsimReference::new(video.width, c, c, opts.refractory_us, &self.logs[..pixels], t0)?;
+        let c = self.contrast.to_vec();
+        let mut sim = EsimReference::new(video.width, &c, &c, opts.refractory_us, &self.logs[..pixels], t0)?;
         let times: Vec<f64> = video.times_us[1..].iter().map(|&t| t as f64).collect();
         let mut events = Vec::new();
         sim.frames(&self.logs[pixels..self.frames * pixels], &times, &mut events)?;

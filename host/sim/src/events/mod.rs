@@ -38,19 +38,71 @@ pub enum EventError {
     Input(String),
 }
 
-/// Per-pixel contrast thresholds: `contrast` with Gaussian mismatch of standard deviation
+/// A sensor's contrast thresholds, log units: one for all pixels, or one per pixel (mismatch). The
+/// uniform case stores one number, so a generator's memory does not grow by 4 bytes a pixel for it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Thresholds {
+    /// The same threshold at each of `pixels` pixels.
+    Uniform {
+        /// Pixels of the sensor.
+        pixels: usize,
+        /// The threshold, log units.
+        contrast: f32,
+    },
+    /// One threshold per pixel, row-major.
+    PerPixel(Vec<f32>),
+}
+
+impl Thresholds {
+    /// Pixels covered.
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Uniform { pixels, .. } => *pixels,
+            Self::PerPixel(c) => c.len(),
+        }
+    }
+
+    /// Whether no pixel is covered.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Every pixel's threshold (for the ESIM-style reference, which takes slices).
+    pub fn to_vec(&self) -> Vec<f32> {
+        match self {
+            Self::Uniform { pixels, contrast } => vec![*contrast; *pixels],
+            Self::PerPixel(c) => c.clone(),
+        }
+    }
+
+    /// The first threshold that is not finite and positive, if any.
+    fn first_invalid(&self) -> Option<f32> {
+        match self {
+            Self::Uniform { contrast, .. } => Some(*contrast),
+            Self::PerPixel(c) => c.iter().copied().find(|c| !(c.is_finite() && *c > 0.0)),
+        }
+        .filter(|c| !(c.is_finite() && *c > 0.0))
+    }
+}
+
+/// Contrast thresholds for `pixels` pixels: `contrast` with Gaussian mismatch of standard deviation
 /// `mismatch_sigma` (v2e: ~0.03 relative; here absolute, in log units), clamped to ≥ 0.01 as ESIM does;
-/// seeded, so the same seed gives the same sensor.
-pub fn pixel_thresholds(pixels: usize, contrast: f64, mismatch_sigma: f64, seed: u64) -> Result<Vec<f32>, EventError> {
+/// seeded, so the same seed gives the same sensor. Without mismatch they are [`Thresholds::Uniform`].
+pub fn pixel_thresholds(
+    pixels: usize,
+    contrast: f64,
+    mismatch_sigma: f64,
+    seed: u64,
+) -> Result<Thresholds, EventError> {
     if !(contrast.is_finite() && contrast > 0.0) {
         return Err(EventError::Contrast(contrast));
     }
     if mismatch_sigma <= 0.0 {
-        return Ok(vec![contrast as f32; pixels]);
+        return Ok(Thresholds::Uniform { pixels, contrast: contrast as f32 });
     }
     let normal = Normal::new(contrast, mismatch_sigma).map_err(|_| EventError::Contrast(mismatch_sigma))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    Ok((0..pixels).map(|_| normal.sample(&mut rng).max(0.01) as f32).collect())
+    Ok(Thresholds::PerPixel((0..pixels).map(|_| normal.sample(&mut rng).max(0.01) as f32).collect()))
 }
 
 fn check_frames(pixels: usize, frames: &[f32]) -> Result<usize, EventError> {

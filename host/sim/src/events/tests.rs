@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::band::BandGenerator;
 use super::esim::EsimReference;
-use super::pixel_thresholds;
+use super::{Thresholds, pixel_thresholds};
 
 /// Window length: divisible by every frame count used, so frame times are whole microseconds.
 const WINDOW_US: u32 = 60_000;
@@ -28,10 +28,11 @@ fn video(w: usize, h: usize, frames: usize, step: f64, seed: u64) -> (Vec<f32>, 
 }
 
 /// Stacks of consecutive windows from the reference: events accumulated per window.
-fn reference_stacks(spec: EventStackSpec, c: &[f32], first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
+fn reference_stacks(spec: EventStackSpec, c: &Thresholds, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
     let w = usize::from(spec.sensor_width);
     let pixels = first.len();
-    let mut esim = EsimReference::new(w, c, c, 0.0, first, 0.0).unwrap();
+    let c = c.to_vec();
+    let mut esim = EsimReference::new(w, &c, &c, 0.0, first, 0.0).unwrap();
     let dt = f64::from(WINDOW_US) / k as f64;
     let mut stacks = Vec::new();
     for (win, chunk) in frames.chunks_exact(k * pixels).enumerate() {
@@ -48,8 +49,8 @@ fn reference_stacks(spec: EventStackSpec, c: &[f32], first: &[f32], frames: &[f3
     stacks
 }
 
-fn band_stacks(spec: EventStackSpec, c: &[f32], first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
-    let mut band = BandGenerator::new(spec, c.to_vec(), first).unwrap();
+fn band_stacks(spec: EventStackSpec, c: &Thresholds, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
+    let mut band = BandGenerator::new(spec, c.clone(), first).unwrap();
     frames
         .chunks_exact(k * first.len())
         .map(|chunk| {
@@ -153,9 +154,12 @@ fn a_moving_textured_edge_fires_on_events_only_where_it_passes() {
 fn bad_inputs_are_errors() {
     let spec = EventStackSpec { sensor_width: 4, sensor_height: 2, downsample: 1, bins: 2, window_us: WINDOW_US };
     let c = vec![0.2; 8];
-    assert!(BandGenerator::new(spec, c.clone(), &[0.0; 7]).is_err());
-    assert!(BandGenerator::new(spec, vec![0.0; 8], &[0.0; 8]).is_err());
-    let mut band = BandGenerator::new(spec, c.clone(), &[0.0; 8]).unwrap();
+    let per_pixel = Thresholds::PerPixel(c.clone());
+    assert!(BandGenerator::new(spec, per_pixel.clone(), &[0.0; 7]).is_err());
+    assert!(BandGenerator::new(spec, Thresholds::PerPixel(vec![0.0; 8]), &[0.0; 8]).is_err());
+    assert!(BandGenerator::new(spec, Thresholds::Uniform { pixels: 8, contrast: -0.2 }, &[0.0; 8]).is_err());
+    assert!(BandGenerator::new(spec, Thresholds::Uniform { pixels: 7, contrast: 0.2 }, &[0.0; 8]).is_err());
+    let mut band = BandGenerator::new(spec, per_pixel, &[0.0; 8]).unwrap();
     let mut counts = vec![0u16; spec.len()];
     assert!(band.window(&[0.0; 12], &mut counts).is_err());
     let mut nan = [0.0f32; 8];
@@ -275,7 +279,7 @@ fn eight_bit_videos_differ_only_by_level_ties() {
                 counts
             })
             .collect();
-        let band = band_stacks(spec, &c, &first, &frames, k);
+        let band = band_stacks(spec, &Thresholds::PerPixel(c.clone()), &first, &frames, k);
         let total: u64 = reference.iter().flatten().map(|&v| u64::from(v)).sum();
         let diff: u64 =
             reference.iter().flatten().zip(band.iter().flatten()).map(|(&a, &b)| u64::from(a.abs_diff(b))).sum();
@@ -283,4 +287,35 @@ fn eight_bit_videos_differ_only_by_level_ties() {
     }
     assert!(worst > 0.0, "the 8-bit video should produce level ties");
     assert!(worst <= 0.02, "worst relative difference {worst}");
+}
+
+#[test]
+fn bands_beyond_i16_widen_the_storage_and_still_match_the_reference() {
+    // Pixels drifting ~1 log unit a frame, up or down, at C = 0.001: ~1000 crossings a frame, and
+    // bands past ±32,767 after ~33 frames.
+    let (w, h, k, windows) = (6, 3, 4, 12);
+    let spec = EventStackSpec { sensor_width: 6, sensor_height: 3, downsample: 3, bins: 2, window_us: WINDOW_US };
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let first: Vec<f32> = (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let sign: Vec<f32> = (0..w * h).map(|p| if p % 3 == 0 { -1.0 } else { 1.0 }).collect();
+    let mut cur = first.clone();
+    let mut frames = Vec::new();
+    for _ in 0..k * windows {
+        for (v, s) in cur.iter_mut().zip(&sign) {
+            *v += s * rng.random_range(0.9..1.1f32);
+        }
+        frames.extend_from_slice(&cur);
+    }
+    let c = Thresholds::Uniform { pixels: w * h, contrast: 0.001 };
+    let reference = reference_stacks(spec, &c, &first, &frames, k);
+    let mut band = BandGenerator::new(spec, c, &first).unwrap();
+    let mut stacks = Vec::new();
+    for (i, chunk) in frames.chunks_exact(k * w * h).enumerate() {
+        let mut counts = vec![0u16; spec.len()];
+        band.window(chunk, &mut counts).unwrap();
+        stacks.push(counts);
+        assert_eq!(band.bands_are_wide(), i >= 8, "narrow until the bands pass ±32,767 (window {i})");
+    }
+    assert_eq!(stacks, reference);
+    assert!(reference.iter().flatten().any(|&n| n > 10_000), "thousands of events per stack pixel and bin");
 }
