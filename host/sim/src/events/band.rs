@@ -169,8 +169,6 @@ pub struct BandGenerator {
     origin_log: Vec<f32>,
     band: Bands,
     rising: Vec<u8>,
-    /// Offset `stack column × channels` of each sensor column (`usize::MAX`: past the last column).
-    col_offset: Vec<usize>,
     /// One row of new band indices (scratch, reused).
     row_bands: Vec<i32>,
     /// One row of ON then OFF event counts (scratch, reused).
@@ -193,9 +191,6 @@ impl BandGenerator {
         if let Some(c) = contrast.first_invalid() {
             return Err(EventError::Contrast(f64::from(c)));
         }
-        let d = usize::from(spec.downsample);
-        let col_offset =
-            (0..w).map(|x| if x / d < spec.width() { x / d * spec.channels() } else { usize::MAX }).collect();
         Ok(Self {
             spec,
             width: w,
@@ -203,7 +198,6 @@ impl BandGenerator {
             origin_log: first_log_frame.to_vec(),
             band: Bands::Narrow(vec![0; pixels]),
             rising: vec![1; pixels],
-            col_offset,
             row_bands: vec![0; w],
             row_counts: vec![0; 2 * w],
         })
@@ -285,14 +279,14 @@ impl BandGenerator {
                 Bands::Narrow(b) => crossings_of_row(&self.row_bands, &mut b[r], rising, on, off),
                 Bands::Wide(b) => crossings_of_row(&self.row_bands, &mut b[r], rising, on, off),
             }
-            // Pass 3: one add per polarity for each group of `d` pixels sharing a stack pixel.
-            // Out-of-stack rows and columns saturate the index past the buffer: nothing is written.
-            let row_base = if sy < stack_h { sy * stack_w * chans } else { usize::MAX };
-            for ((on, off), cols) in on.chunks(d).zip(off.chunks(d)).zip(self.col_offset.chunks(d)) {
-                let base = row_base.saturating_add(cols[0]);
-                for (sum, ch) in [off.iter().sum::<u32>(), on.iter().sum::<u32>()].into_iter().zip(channels) {
-                    if let Some(count) = counts.get_mut(base.saturating_add(ch)) {
-                        *count = count.saturating_add(sum.min(u32::from(u16::MAX)) as u16);
+            // Pass 3: one add per polarity for each group of `d` pixels sharing a stack pixel; rows
+            // and columns past the stack's emit nothing.
+            if sy < stack_h {
+                let stack_row = &mut counts[sy * stack_w * chans..(sy + 1) * stack_w * chans];
+                let groups = stack_row.chunks_exact_mut(chans).zip(on.chunks_exact(d).zip(off.chunks_exact(d)));
+                for (px, (on, off)) in groups {
+                    for (sum, ch) in [off.iter().sum::<u32>(), on.iter().sum::<u32>()].into_iter().zip(channels) {
+                        px[ch] = px[ch].saturating_add(sum.min(u32::from(u16::MAX)) as u16);
                     }
                 }
             }
