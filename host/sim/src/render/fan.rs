@@ -10,7 +10,7 @@
 
 use super::camera::RayRow;
 use super::integral_f32_to_i32;
-use super::scene::{CircleTerms, Hit, Scene, circle_hit};
+use super::scene::{Hit, Scene, circle_hit};
 use crate::forest::Tree;
 
 /// Bins over the full circle of horizontal directions (a pixel of the default camera spans 2–3).
@@ -173,10 +173,10 @@ impl AzimuthFan {
         self.cast_in_bin(scene, o, d, ray_bin(d), t_ground, t_max)
     }
 
-    /// For every ray of `rays`, the tree whose surface it meets first (if any, range and heights
-    /// aside: [`crate::render::texture::TexelRow::fill`] applies those), into `row`. In lanes (AVX2
-    /// when the CPU has it): the bins, the distance limits and the test against each bin's nearest
-    /// tree; then, one by one, the rays whose bins list more trees.
+    /// For every ray of `rays`, the tree it may meet first, into `row`: in lanes (AVX2 when the CPU
+    /// has it) the bins and distance limits, and each bin's nearest tree; then, one by one, the
+    /// nearest of several for the rays whose bins list more. Whether the ray meets that tree within
+    /// range and below the tops, [`crate::render::texture::TexelRow::fill`] tests with the texels.
     pub fn nearest_row(&self, scene: &Scene, o: [f64; 3], rays: &RayRow, row: &mut RowCast) {
         row.prepare(self, scene, o, rays);
         let trees = scene.trees();
@@ -262,7 +262,8 @@ pub struct RowCast {
     pub(crate) t_ground: Vec<f64>,
     /// Distance within which a tree hit counts along each ray, m.
     pub(crate) t_max: Vec<f64>,
-    /// The tree each ray meets first, or [`NO_TREE`].
+    /// The tree each ray meets first, or [`NO_TREE`]; for a ray whose bin lists one tree, that
+    /// tree, which the ray may miss ([`super::scene::CircleTerms::hits`] tells).
     pub(crate) tree: Vec<u32>,
     /// That tree's centre x (world), m.
     pub(crate) tree_x_m: Vec<f64>,
@@ -302,7 +303,7 @@ impl RowCast {
         self.prepare_generic(fan, scene, o, rays);
     }
 
-    /// Each ray's bin and limits, and the test against its bin's nearest tree, in lanes.
+    /// Each ray's bin and limits in lanes, and its bin's nearest tree.
     #[inline(always)]
     fn prepare_generic(&mut self, fan: &AzimuthFan, scene: &Scene, o: [f64; 3], rays: &RayRow) {
         let n = rays.len.min(self.bin.len()).min(rays.x.len());
@@ -318,16 +319,11 @@ impl RowCast {
             bins[i] = ray_bin(d);
             (t_ground[i], t_max[i]) = scene.ray_limits(o, d);
         }
-        // The bins' nearest trees, copied out one by one (lanes would need gathers)…
+        // The bins' nearest trees, copied out one by one (lanes would need gathers); whether the
+        // ray meets its tree is tested in lanes with the texels.
         for i in 0..n {
             let b = (bins[i] as usize).min(BINS);
             (tree[i], tree_x[i], tree_y[i], tree_r[i]) = (first[b], fx[b], fy[b], fr[b]);
-        }
-        // … and tested in lanes.
-        for i in 0..n {
-            let d = [xs[i], ys[i], zs[i]];
-            let mask = u32::from(CircleTerms::new(o, d, tree_x[i], tree_y[i], tree_r[i]).hits()).wrapping_neg();
-            tree[i] = (tree[i] & mask) | (NO_TREE & !mask);
         }
     }
 }

@@ -223,7 +223,7 @@ impl CircleTerms {
     /// Whether the ray starts outside the circle and meets it ahead.
     #[inline(always)]
     pub(crate) fn hits(&self) -> bool {
-        self.c > 0.0 && self.b < 0.0 && self.disc >= 0.0
+        (self.c > 0.0) & (self.b < 0.0) & (self.disc >= 0.0)
     }
 
     /// The distance to the first intersection (meaningful when [`CircleTerms::hits`]).

@@ -192,8 +192,9 @@ impl TexelRow {
         for i in 0..n {
             let d = [dx[i], dy[i], dz[i]];
             let tree = [tx[i], ty[i], tr[i]];
-            let t_tree = CircleTerms::new(o, d, tree[0], tree[1], tree[2]).t();
-            let on_tree = (index[i] != NO_TREE) & (t_tree < t_max[i]);
+            let terms = CircleTerms::new(o, d, tree[0], tree[1], tree[2]);
+            let t_tree = terms.t();
+            let on_tree = (index[i] != NO_TREE) & terms.hits() & (t_tree < t_max[i]);
             let on_ground = t_ground[i] <= scene.max_range_m;
             let bark = Texel::bark(scene, seed, o, d, t_tree, tree, index[i]);
             let (ground, sky) = (Texel::ground(scene, seed, o, d, t_ground[i]), Texel::sky(seed, d));
