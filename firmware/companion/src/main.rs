@@ -2,7 +2,8 @@
 //! configured rate, sending MSP or MAVLink to the flight controller, and writes a flight log.
 
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
@@ -97,9 +98,21 @@ fn main() -> Result<()> {
         "flying {}",
         args.blob.display()
     );
-    let stop = AtomicBool::new(false);
+    // SIGINT or SIGTERM ends the loop at the next period (the flight log holds every period flown,
+    // and the flight controller's own link-loss failsafe takes over); a second one exits at once.
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = Arc::clone(&stop);
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::Relaxed) {
+            std::process::exit(130);
+        }
+    })
+    .context("installing the SIGINT/SIGTERM handler")?;
     let duration = args.duration_s.map(Duration::from_secs_f64);
     let s = control::run(&mut companion, duration, &stop)?;
+    if stop.load(Ordering::Relaxed) {
+        tracing::info!("stopped by SIGINT/SIGTERM after {} periods", s.steps);
+    }
     let pct =
         |v: &[u32]| format!("p50 {} µs, p99 {} µs, max {} µs", quantile(v, 0.5), quantile(v, 0.99), quantile(v, 1.0));
     println!(

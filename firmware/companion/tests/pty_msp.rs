@@ -285,3 +285,46 @@ fn a_dry_run_logs_commands_without_a_flight_controller() {
     assert!(commands[switch..].iter().all(|c| *c == [3.0, 0.5, 0.0]), "and it holds");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// SIGINT (or SIGTERM) ends the loop at the next period: the process exits cleanly, prints its
+/// summary, and the flight log holds every period it reports.
+#[test]
+fn a_signal_stops_the_loop_cleanly_with_the_log_complete() {
+    for signal in ["-INT", "-TERM"] {
+        let dir: PathBuf =
+            std::env::temp_dir().join(format!("evpilot-companion-signal{signal}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        aedat4::write(&dir.join("bar.aedat4"), 48, 36, &sweeping_bar(500_000), 10_000).unwrap();
+        let cfg_text = config(&dir, "/dev/evpilot-no-such-port", free_udp_port())
+            .replace("sensor_width = 48\n", "sensor_width = 48\nrepeat = true\n");
+        std::fs::write(dir.join("companion.toml"), &cfg_text).unwrap();
+        // No duration: without the signal it would fly the looping recording for ever.
+        let mut child = Command::new(env!("CARGO_BIN_EXE_evpilot-companion"))
+            .args(["--config", dir.join("companion.toml").to_str().unwrap(), "--blob", GOLDEN_BLOB, "--dry-run"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let log = dir.join("flight.evlog");
+        let start = Instant::now();
+        while std::fs::read(&log).map_or(0, |b| flight_log::records(&b).count()) < 20 {
+            assert!(start.elapsed() < Duration::from_secs(20), "the companion flies");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let kill = Command::new("kill").args([signal, &child.id().to_string()]).status().unwrap();
+        assert!(kill.success());
+        let start = Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            assert!(start.elapsed() < Duration::from_secs(5), "{signal} stops the loop within a period or so");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let out = child.wait_with_output().unwrap();
+        let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success(), "{signal}: {stderr}");
+        assert!(stderr.contains("stopped by SIGINT/SIGTERM"), "{stderr}");
+        let periods: usize = stdout.split(" periods").next().and_then(|n| n.trim().parse().ok()).expect("summary");
+        let records = flight_log::records(&std::fs::read(&log).unwrap()).map(Result::unwrap).count();
+        assert!(periods >= 20 && records == periods, "{signal}: {periods} periods reported, {records} logged");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
