@@ -201,14 +201,18 @@ fn encode(shard: &Shard, shapes: &Shapes) -> Result<Vec<u8>, String> {
     macro_rules! member {
         ($name:expr, $shape:expr, $data:expr) => {{
             zip.start_file(format!("{}.npy", $name), opts).map_err(|e| e.to_string())?;
+            // npyz writes element by element, and every write into flate2's encoder zeroes its
+            // 32 KiB buffer: buffered, the encoder sees 64 KiB at a time.
+            let mut buf = std::io::BufWriter::with_capacity(1 << 16, &mut zip);
             let mut wr = npyz::WriteOptions::new()
                 .default_dtype()
                 .shape(&$shape)
-                .writer(&mut zip)
+                .writer(&mut buf)
                 .begin_nd()
                 .map_err(|e| e.to_string())?;
             wr.extend($data.iter().copied()).map_err(|e| e.to_string())?;
             wr.finish().map_err(|e| e.to_string())?;
+            std::io::Write::flush(&mut buf).map_err(|e| e.to_string())?;
         }};
     }
     member!("events", [n, h, w, c], shard.events);
