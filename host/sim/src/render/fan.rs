@@ -46,25 +46,21 @@ pub trait Float:
     fn abs(self) -> Self;
 }
 
-impl Float for f32 {
-    const ZERO: Self = 0.0;
-    const TWO: Self = 2.0;
-    const FOUR: Self = 4.0;
-    #[inline(always)]
-    fn abs(self) -> Self {
-        f32::abs(self)
-    }
+macro_rules! float {
+    ($t:ty) => {
+        impl Float for $t {
+            const ZERO: Self = 0.0;
+            const TWO: Self = 2.0;
+            const FOUR: Self = 4.0;
+            #[inline(always)]
+            fn abs(self) -> Self {
+                <$t>::abs(self)
+            }
+        }
+    };
 }
-
-impl Float for f64 {
-    const ZERO: Self = 0.0;
-    const TWO: Self = 2.0;
-    const FOUR: Self = 4.0;
-    #[inline(always)]
-    fn abs(self) -> Self {
-        f64::abs(self)
-    }
-}
+float!(f32);
+float!(f64);
 
 /// Bin of the horizontal direction `(x, y)`, from the pseudo-angle in f32 (4× cheaper in lanes; its
 /// error, under 1e-3 bin, is well inside the bins of margin the fan leaves around each tree).
@@ -166,11 +162,28 @@ impl AzimuthFan {
     }
 
     /// First hit of the unit ray `o + t·d` (the `o` the fan was built for), exactly as
-    /// [`Scene::cast`] finds it.
-    #[inline]
-    pub fn cast(&self, scene: &Scene, o: [f64; 3], d: [f64; 3]) -> Hit {
+    /// [`Scene::cast`] finds it: the single-ray form of what [`AzimuthFan::nearest_row`] and the
+    /// texel pass do, with which the tests check the index against the grid, ray by ray.
+    #[cfg(test)]
+    pub(crate) fn cast(&self, scene: &Scene, o: [f64; 3], d: [f64; 3]) -> Hit {
         let (t_ground, t_max) = scene.ray_limits(o, d);
-        self.cast_in_bin(scene, o, d, ray_bin(d), t_ground, t_max)
+        let bin = ray_bin(d) as usize;
+        if bin != VERTICAL {
+            let n = usize::from(self.counts[bin]);
+            let tree = if n > CAP {
+                scene.trees_along(o, d, t_max)
+            } else {
+                let trees = scene.trees();
+                self.nearest_of(trees, &self.entries[bin * CAP..bin * CAP + n], o, d)
+                    .and_then(|k| circle_hit(o, d, &trees[k as usize]).map(|t| (t, k)))
+                    .filter(|&(t, _)| t < t_max)
+                    .map(|(t, index)| Hit::Tree { t, index })
+            };
+            if let Some(hit) = tree {
+                return hit;
+            }
+        }
+        scene.beyond_trees(t_ground)
     }
 
     /// For every ray of `rays`, the tree it may meet first, into `row`: in lanes (AVX2 when the CPU
@@ -215,27 +228,6 @@ impl AzimuthFan {
             }
         }
         best.map(|(_, k)| k)
-    }
-
-    #[inline(always)]
-    fn cast_in_bin(&self, scene: &Scene, o: [f64; 3], d: [f64; 3], bin: u32, t_ground: f64, t_max: f64) -> Hit {
-        if bin as usize != VERTICAL {
-            let bin = bin as usize;
-            let n = usize::from(self.counts[bin]);
-            let tree = if n > CAP {
-                scene.trees_along(o, d, t_max)
-            } else {
-                let trees = scene.trees();
-                self.nearest_of(trees, &self.entries[bin * CAP..bin * CAP + n], o, d)
-                    .and_then(|k| circle_hit(o, d, &trees[k as usize]).map(|t| (t, k)))
-                    .filter(|&(t, _)| t < t_max)
-                    .map(|(t, index)| Hit::Tree { t, index })
-            };
-            if let Some(hit) = tree {
-                return hit;
-            }
-        }
-        scene.beyond_trees(t_ground)
     }
 }
 
