@@ -76,11 +76,8 @@ fn bin_of(x: f64, y: f64) -> usize {
 pub struct AzimuthFan {
     /// Trees listed per bin; `CAP + 1` marks a bin that overflowed.
     counts: Vec<u8>,
-    /// The nearest listed tree per bin (centre x, y and radius, m, and index), [`NOWHERE`] and
-    /// [`NO_TREE`] for an empty bin: what a ray tests in lanes before any bin with more.
-    first_x_m: Vec<f64>,
-    first_y_m: Vec<f64>,
-    first_radius_m: Vec<f64>,
+    /// The nearest listed tree per bin, [`NO_TREE`] for an empty bin: what a ray of a bin that
+    /// lists one tree is tested against in lanes.
     first: Vec<u32>,
     /// `CAP` tree indices per bin.
     entries: Vec<u32>,
@@ -94,9 +91,6 @@ impl AzimuthFan {
     pub fn new(scene: &Scene, o: [f64; 3]) -> Self {
         let mut fan = Self {
             counts: vec![0; BINS + 1],
-            first_x_m: vec![NOWHERE.x_m; BINS + 1],
-            first_y_m: vec![NOWHERE.y_m; BINS + 1],
-            first_radius_m: vec![NOWHERE.radius_m; BINS + 1],
             first: vec![NO_TREE; BINS + 1],
             entries: vec![0; BINS * CAP],
             hidden_beyond_m: vec![f64::INFINITY; BINS],
@@ -140,7 +134,6 @@ impl AzimuthFan {
             }
             let n = usize::from(self.counts[bin]);
             if n == 0 {
-                (self.first_x_m[bin], self.first_y_m[bin], self.first_radius_m[bin]) = (t.x_m, t.y_m, t.radius_m);
                 self.first[bin] = k;
             }
             if n < CAP {
@@ -304,8 +297,7 @@ impl RowCast {
         let (bins, t_ground, t_max) = (&mut self.bin[..n], &mut self.t_ground[..n], &mut self.t_max[..n]);
         let (tree, tree_x, tree_y, tree_r) =
             (&mut self.tree[..n], &mut self.tree_x_m[..n], &mut self.tree_y_m[..n], &mut self.tree_radius_m[..n]);
-        let (first, fx, fy, fr) =
-            (&fan.first[..=BINS], &fan.first_x_m[..=BINS], &fan.first_y_m[..=BINS], &fan.first_radius_m[..=BINS]);
+        let (first, trees) = (&fan.first[..=BINS], scene.trees());
         for i in 0..n {
             let d = [xs[i], ys[i], zs[i]];
             bins[i] = ray_bin(d);
@@ -314,8 +306,9 @@ impl RowCast {
         // The bins' nearest trees, copied out one by one (lanes would need gathers); whether the
         // ray meets its tree is tested in lanes with the texels.
         for i in 0..n {
-            let b = (bins[i] as usize).min(BINS);
-            (tree[i], tree_x[i], tree_y[i], tree_r[i]) = (first[b], fx[b], fy[b], fr[b]);
+            let k = first[(bins[i] as usize).min(BINS)];
+            let t = trees.get(k as usize).copied().unwrap_or(NOWHERE);
+            (tree[i], tree_x[i], tree_y[i], tree_r[i]) = (k, t.x_m, t.y_m, t.radius_m);
         }
     }
 }
