@@ -11,9 +11,9 @@ use std::time::Instant;
 use anyhow::{Result, ensure};
 use clap::Args;
 use evpilot_core::event_stack::{EventStack, EventStackSpec};
+use evpilot_sim::events::Sensor;
 use evpilot_sim::events::band::BandGenerator;
 use evpilot_sim::events::esim::EsimReference;
-use evpilot_sim::events::pixel_thresholds;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -32,9 +32,15 @@ pub struct BenchEventsArgs {
     /// Temporal bins per stack (must divide `--frames`).
     #[arg(long, default_value_t = 4)]
     pub bins: u16,
-    /// Contrast threshold, log units.
+    /// Contrast threshold, log units (the ON threshold with `--contrast-off`).
     #[arg(long, default_value_t = 0.2)]
     pub contrast: f64,
+    /// A separate OFF threshold, log units (the band generator's counting form).
+    #[arg(long)]
+    pub contrast_off: Option<f64>,
+    /// Refractory period, µs (0: none).
+    #[arg(long, default_value_t = 0.0)]
+    pub refractory_us: f64,
     /// Standard deviation of the per-frame log-intensity step of the synthetic video.
     #[arg(long, default_value_t = 0.1)]
     pub step: f64,
@@ -63,19 +69,21 @@ pub fn events(args: &BenchEventsArgs) -> Result<()> {
         }
         frames.extend_from_slice(&cur);
     }
-    let c = pixel_thresholds(pixels, args.contrast, 0.0, 0)?;
-    // The reference takes one threshold per pixel, shared by all its environments.
-    let c_px = c.to_vec();
+    let sensor = Sensor::seeded(pixels, (args.contrast, args.contrast_off), 0.0, args.refractory_us, 0)?;
+    // The reference takes one threshold per pixel and polarity, shared by all its environments.
+    let (c_on, c_off) = (sensor.on.to_vec(), sensor.off().to_vec());
     let dt = f64::from(WINDOW_US) / args.frames as f64;
     let times: Vec<f64> = (1..=args.frames).map(|i| i as f64 * dt).collect();
 
     println!(
-        "evpilot bench events: {w}x{h} -> {}x{} stack, {} frames, {} bins, C = {}, synthetic random-walk video",
+        "evpilot bench events: {w}x{h} -> {}x{} stack, {} frames, {} bins, C = {}{}{}, synthetic random-walk video",
         spec.width(),
         spec.height(),
         args.frames,
         args.bins,
-        args.contrast
+        args.contrast,
+        args.contrast_off.map(|c| format!(" (OFF {c})")).unwrap_or_default(),
+        if args.refractory_us > 0.0 { format!(", refractory {} µs", args.refractory_us) } else { String::new() },
     );
     println!(
         "  envs | band ms | ref ms | speed-up | band peak MB | ref peak MB | memory ratio | events/env | same stacks"
@@ -87,7 +95,7 @@ pub fn events(args: &BenchEventsArgs) -> Result<()> {
             (0..n)
                 .into_par_iter()
                 .map(|_| {
-                    let mut g = BandGenerator::new(spec, c.clone(), &first)?;
+                    let mut g = BandGenerator::new(spec, sensor.clone(), &first)?;
                     let mut counts = vec![0u16; spec.len()];
                     g.window(&frames, &mut counts)?;
                     Ok(counts)
@@ -102,7 +110,7 @@ pub fn events(args: &BenchEventsArgs) -> Result<()> {
             let events: Vec<_> = (0..n)
                 .into_par_iter()
                 .map(|_| {
-                    let mut sim = EsimReference::new(w, &c_px, &c_px, 0.0, &first, 0.0)?;
+                    let mut sim = EsimReference::new(w, &c_on, &c_off, args.refractory_us, &first, 0.0)?;
                     let mut ev = Vec::new();
                     sim.frames(&frames, &times, &mut ev)?;
                     Ok(ev)

@@ -29,9 +29,12 @@ pub struct EventsArgs {
     /// Frame rate, Hz, when the frames are equally spaced (instead of `--timestamps`).
     #[arg(long)]
     pub fps: Option<f64>,
-    /// Contrast threshold C, log-intensity units.
+    /// Contrast threshold C, log-intensity units (the ON threshold when --contrast-off is given).
     #[arg(long, default_value_t = 0.2)]
     pub contrast: f64,
+    /// OFF threshold, log-intensity units (default: --contrast).
+    #[arg(long)]
+    pub contrast_off: Option<f64>,
     /// Standard deviation of the per-pixel threshold mismatch.
     #[arg(long, default_value_t = 0.0)]
     pub mismatch: f64,
@@ -47,7 +50,7 @@ pub struct EventsArgs {
     /// Integer divisor of pixel coordinates (3: 640×480 → 213×160).
     #[arg(long, default_value_t = 1)]
     pub downsample: u16,
-    /// Refractory period of the sparse reference, ms.
+    /// Refractory period, ms (stacks and sparse events).
     #[arg(long, default_value_t = 0.0)]
     pub refractory_ms: f64,
     /// Shot-noise events per pixel per second added to the stacks (v2e "noisy": 5).
@@ -180,6 +183,7 @@ pub fn run(args: &EventsArgs) -> Result<()> {
     );
     let opts = ConvertOptions {
         contrast: args.contrast,
+        contrast_off: args.contrast_off,
         mismatch_sigma: args.mismatch,
         seed: args.seed,
         bins: args.bins,
@@ -204,7 +208,7 @@ pub fn run(args: &EventsArgs) -> Result<()> {
         args.out.display()
     );
     if let Some(sparse) = &args.sparse {
-        let events = prepared.events(&opts)?;
+        let events = prepared.events()?;
         let rows =
             events.iter().map(|e| [e.t_us as i64, i64::from(e.x), i64::from(e.y), if e.positive { 1 } else { -1 }]);
         if sparse.extension().is_some_and(|e| e == "csv") {

@@ -89,7 +89,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     }
     let spec =
         EventStackSpec { sensor_width: w as u16, sensor_height: h as u16, downsample: 1, bins: 1, window_us: 20_000 };
-    let mut band = BandGenerator::new(spec, pixel_thresholds(w * h, args.contrast, 0.0, 0)?, &first)?;
+    let mut band = BandGenerator::new(spec, pixel_thresholds(w * h, args.contrast, 0.0, 0)?.into(), &first)?;
     let mut counts = vec![0u16; spec.len()];
     band.window(&frames, &mut counts)?;
 

@@ -117,6 +117,31 @@ fn events_converts_a_video_into_stacks_and_sparse_events() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("increase strictly"));
     let o = evpilot(&["events", "--video", "video.npy", "--fps", "1000", "--contrast", "0", "--out", "x.npy"], &d);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("contrast"));
+    let o = evpilot(&["events", "--video", "video.npy", "--fps", "1000", "--contrast-off=-1", "--out", "x.npy"], &d);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("contrast threshold -1"));
+    let o = evpilot(&["events", "--video", "video.npy", "--fps", "1000", "--refractory-ms=-2", "--out", "x.npy"], &d);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("refractory"));
+    // With a 5 ms refractory period, each pixel's one crossing of the sweep survives (far apart), and
+    // stacks and sparse events still agree.
+    let io = [
+        "--video",
+        "video.npy",
+        "--out",
+        "r.npy",
+        "--sparse",
+        "r.csv",
+        "--refractory-ms",
+        "5",
+        "--contrast-off",
+        "0.3",
+    ];
+    let o = evpilot(&[EVENTS_ARGS, &io].concat(), &d);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Vec<u16> =
+        npyz::NpyFile::new(std::fs::read(d.join("r.npy")).unwrap().as_slice()).unwrap().into_vec().unwrap();
+    let r_total: u64 = r.iter().map(|&c| u64::from(c)).sum();
+    assert_eq!(std::fs::read_to_string(d.join("r.csv")).unwrap().lines().count() as u64 - 1, r_total);
+    assert!(r_total > 0 && r_total < on, "the period drops the repeated crossings ({r_total} of {on})");
     // The same video as a folder of 8-bit PNG frames gives the same stacks up to 8-bit rounding
     // (0.9 and 0.1 are not multiples of 1/255): same shape, ON events only.
     std::fs::create_dir_all(d.join("frames")).unwrap();

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::band::BandGenerator;
 use super::noise::NoiseModel;
-use super::{EventError, pixel_thresholds};
+use super::{EventError, Sensor};
 use crate::dynamics::QuadState;
 use crate::error::ConfigError;
 use crate::forest::Forest;
@@ -41,8 +41,15 @@ pub struct EventCameraConfig {
     pub frames_per_step: usize,
     /// Contrast threshold, log units.
     pub contrast: f64,
-    /// Per-pixel threshold mismatch σ, log units (0 = none).
+    /// OFF (darkening) threshold, log units; absent: `contrast` (symmetric, the paper's bands).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub contrast_off: Option<f64>,
+    /// Per-pixel threshold mismatch σ, log units (0 = none), drawn independently for OFF thresholds
+    /// when they are set apart.
     pub mismatch_sigma: f64,
+    /// Refractory period, µs; absent: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refractory_us: Option<f64>,
     /// Bin width of the three-band distance map, degrees (the teacher's 11.25°).
     pub band_bin_deg: f64,
     /// Range cap of the three-band distance map, m.
@@ -60,7 +67,9 @@ impl Default for EventCameraConfig {
             bins: 2,
             frames_per_step: 8,
             contrast: 0.2,
+            contrast_off: None,
             mismatch_sigma: 0.0,
+            refractory_us: None,
             band_bin_deg: 11.25,
             band_range_m: 10.0,
         }
@@ -112,8 +121,18 @@ impl EventCameraConfig {
         if !(self.contrast.is_finite() && self.contrast > 0.0) {
             return Err(oor("sim.camera.contrast", self.contrast, "> 0"));
         }
-        if !(self.mismatch_sigma.is_finite() && self.mismatch_sigma >= 0.0) {
-            return Err(oor("sim.camera.mismatch_sigma", self.mismatch_sigma, ">= 0"));
+        if let Some(c) = self.contrast_off
+            && !(c.is_finite() && c > 0.0)
+        {
+            return Err(oor("sim.camera.contrast_off", c, "> 0"));
+        }
+        for (field, v) in [
+            ("sim.camera.mismatch_sigma", self.mismatch_sigma),
+            ("sim.camera.refractory_us", self.refractory_us.unwrap_or(0.0)),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(oor(field, v, ">= 0"));
+            }
         }
         if self.band_map_len() == 0 {
             return Err(oor("sim.camera.band_bin_deg", self.band_bin_deg, "at least one bin inside the field of view"));
@@ -229,8 +248,9 @@ impl EventCamera {
         render(&camera, &scene, quad, &mut img, Some(&mut depth));
         let first: Vec<f32> = img.iter().map(|&i| (LOG_EPS + shift.light(i)).ln()).collect();
         let spec = cfg.spec(control_dt_s);
-        let contrast = pixel_thresholds(pixels, cfg.contrast, cfg.mismatch_sigma, seed)?;
-        let band = BandGenerator::new(spec, contrast, &first)?;
+        let contrast = (cfg.contrast, cfg.contrast_off);
+        let sensor = Sensor::seeded(pixels, contrast, cfg.mismatch_sigma, cfg.refractory_us.unwrap_or(0.0), seed)?;
+        let band = BandGenerator::new(spec, sensor, &first)?;
         Ok(Self {
             cfg: cfg.clone(),
             shift,

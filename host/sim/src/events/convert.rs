@@ -10,9 +10,8 @@
 use evpilot_core::event_stack::{Event, EventStackSpec};
 
 use super::band::BandGenerator;
-use super::esim::EsimReference;
 use super::noise::NoiseModel;
-use super::{EventError, Thresholds, pixel_thresholds};
+use super::{EventError, Sensor};
 
 /// Offset added to intensities before the logarithm (ESIM's `log_eps`).
 pub const LOG_EPS: f32 = 1e-3;
@@ -33,8 +32,10 @@ pub struct Video<'a> {
 /// Sensor and stack settings of a conversion.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ConvertOptions {
-    /// Contrast threshold C, log units (> 0).
+    /// Contrast threshold C, log units (> 0); the ON threshold when `contrast_off` is set.
     pub contrast: f64,
+    /// OFF threshold, log units (> 0); `None`: `contrast`.
+    pub contrast_off: Option<f64>,
     /// Standard deviation of the per-pixel threshold mismatch (0: none).
     pub mismatch_sigma: f64,
     /// Seed of the mismatch.
@@ -45,7 +46,7 @@ pub struct ConvertOptions {
     pub window_us: u32,
     /// Integer divisor of coordinates.
     pub downsample: u16,
-    /// Refractory period of the reference simulator, µs (sparse output only).
+    /// Refractory period, µs (0: none).
     pub refractory_us: f64,
     /// Shot and leak noise added to the stacks (stacks only).
     pub noise: NoiseModel,
@@ -107,20 +108,22 @@ pub fn stack_spec(video: &Video<'_>, opts: &ConvertOptions) -> Result<EventStack
     Ok(spec)
 }
 
-/// A validated video with its log frames and per-pixel thresholds, computed once for both outputs.
+/// A validated video with its log frames and sensor, computed once for both outputs.
 #[derive(Clone, Debug)]
 pub struct Prepared<'a> {
     video: Video<'a>,
     frames: usize,
     logs: Vec<f32>,
-    contrast: Thresholds,
+    sensor: Sensor,
 }
 
-/// Checks `video` and computes its log frames and `opts`' thresholds.
+/// Checks `video` and computes its log frames and `opts`' sensor (thresholds, refractory period).
 pub fn prepare<'a>(video: &Video<'a>, opts: &ConvertOptions) -> Result<Prepared<'a>, EventError> {
     let frames = video.check()?;
-    let contrast = pixel_thresholds(video.width * video.height, opts.contrast, opts.mismatch_sigma, opts.seed)?;
-    Ok(Prepared { video: *video, frames, logs: video.log_frames(), contrast })
+    let pixels = video.width * video.height;
+    let contrast = (opts.contrast, opts.contrast_off);
+    let sensor = Sensor::seeded(pixels, contrast, opts.mismatch_sigma, opts.refractory_us, opts.seed)?;
+    Ok(Prepared { video: *video, frames, logs: video.log_frames(), sensor })
 }
 
 impl Prepared<'_> {
@@ -129,7 +132,7 @@ impl Prepared<'_> {
         let (video, frames, logs) = (&self.video, self.frames, &self.logs);
         let spec = stack_spec(video, opts)?;
         let pixels = video.width * video.height;
-        let mut band = BandGenerator::new(spec, self.contrast.clone(), &logs[..pixels])?;
+        let mut band = BandGenerator::new(spec, self.sensor.clone(), &logs[..pixels])?;
         let t0 = video.times_us[0];
         let window = u64::from(spec.window_us);
         let n_windows = ((video.times_us[frames - 1] - t0 - 1) / window + 1) as usize;
@@ -139,7 +142,7 @@ impl Prepared<'_> {
             let n = (rel / window) as usize;
             let bin = spec.bin_of(rel - n as u64 * window).unwrap_or(0);
             let stack = &mut counts[n * spec.len()..(n + 1) * spec.len()];
-            band.frame(&logs[k * pixels..(k + 1) * pixels], bin, stack)?;
+            band.frame(&logs[k * pixels..(k + 1) * pixels], (video.times_us[k] - t0) as f64, bin, stack)?;
         }
         for (n, stack) in counts.chunks_exact_mut(spec.len()).enumerate() {
             opts.noise.add(&spec, opts.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ n as u64, stack);
@@ -148,11 +151,10 @@ impl Prepared<'_> {
     }
 
     /// Sparse events of the whole video from the reference simulator (the same thresholds).
-    pub fn events(&self, opts: &ConvertOptions) -> Result<Vec<Event>, EventError> {
+    pub fn events(&self) -> Result<Vec<Event>, EventError> {
         let (video, pixels) = (&self.video, self.video.width * self.video.height);
         let t0 = video.times_us[0] as f64;
-        let c = self.contrast.to_vec();
-        let mut sim = EsimReference::new(video.width, &c, &c, opts.refractory_us, &self.logs[..pixels], t0)?;
+        let mut sim = self.sensor.reference(video.width, &self.logs[..pixels], t0)?;
         let times: Vec<f64> = video.times_us[1..].iter().map(|&t| t as f64).collect();
         let mut events = Vec::new();
         sim.frames(&self.logs[pixels..self.frames * pixels], &times, &mut events)?;

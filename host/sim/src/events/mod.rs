@@ -6,7 +6,9 @@ pub mod band;
 pub mod camera_rig;
 pub mod convert;
 pub mod esim;
+mod lanes;
 pub mod noise;
+mod refractory;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -67,6 +69,14 @@ impl Thresholds {
         self.len() == 0
     }
 
+    /// The threshold of pixel `p`.
+    pub fn at(&self, p: usize) -> f32 {
+        match self {
+            Self::Uniform { contrast, .. } => *contrast,
+            Self::PerPixel(c) => c[p],
+        }
+    }
+
     /// Every pixel's threshold (for the ESIM-style reference, which takes slices).
     pub fn to_vec(&self) -> Vec<f32> {
         match self {
@@ -103,6 +113,84 @@ pub fn pixel_thresholds(
     let normal = Normal::new(contrast, mismatch_sigma).map_err(|_| EventError::Contrast(mismatch_sigma))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     Ok(Thresholds::PerPixel((0..pixels).map(|_| normal.sample(&mut rng).max(0.01) as f32).collect()))
+}
+
+/// A sensor's event model besides its frames: ON and OFF thresholds and the refractory period.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sensor {
+    /// ON (brightening) thresholds, log units.
+    pub on: Thresholds,
+    /// OFF (darkening) thresholds, log units; `None`: the ON ones (the paper's symmetric bands).
+    pub off: Option<Thresholds>,
+    /// Refractory period, µs (0: none): a pixel's event less than this after its last kept event is
+    /// dropped, while its reference level still moves (ESIM).
+    pub refractory_us: f64,
+}
+
+impl From<Thresholds> for Sensor {
+    /// Symmetric thresholds, no refractory period.
+    fn from(on: Thresholds) -> Self {
+        Self { on, off: None, refractory_us: 0.0 }
+    }
+}
+
+impl Sensor {
+    /// A seeded sensor of `pixels` pixels: ON threshold `on`, OFF threshold `off` (`None`: the same
+    /// per-pixel thresholds as ON), each with Gaussian mismatch `mismatch_sigma` drawn independently
+    /// (as v2e does), and a refractory period.
+    pub fn seeded(
+        pixels: usize,
+        (on, off): (f64, Option<f64>),
+        mismatch_sigma: f64,
+        refractory_us: f64,
+        seed: u64,
+    ) -> Result<Self, EventError> {
+        let on_thresholds = pixel_thresholds(pixels, on, mismatch_sigma, seed)?;
+        let off = match off {
+            None => None,
+            Some(off) => Some(pixel_thresholds(pixels, off, mismatch_sigma, seed ^ 0x0FF0_0FF0_0FF0_0FF0)?),
+        };
+        let sensor = Self { on: on_thresholds, off, refractory_us };
+        sensor.validate(pixels)?;
+        Ok(sensor)
+    }
+
+    /// The OFF thresholds (the ON ones when they are not set apart).
+    pub fn off(&self) -> &Thresholds {
+        self.off.as_ref().unwrap_or(&self.on)
+    }
+
+    /// Checks that both thresholds cover `pixels` pixels and are positive, and that the refractory
+    /// period is finite and ≥ 0.
+    pub fn validate(&self, pixels: usize) -> Result<(), EventError> {
+        for c in [&self.on, self.off()] {
+            if c.len() != pixels {
+                return Err(EventError::FrameSize { pixels, got: c.len() });
+            }
+            if let Some(c) = c.first_invalid() {
+                return Err(EventError::Contrast(f64::from(c)));
+            }
+        }
+        if !(self.refractory_us.is_finite() && self.refractory_us >= 0.0) {
+            return Err(EventError::Input(format!(
+                "refractory period {} µs must be finite and >= 0",
+                self.refractory_us
+            )));
+        }
+        Ok(())
+    }
+
+    /// The ESIM-style reference for this sensor, its references at `first_log_frame` (`width` columns)
+    /// taken at `t0_us`.
+    pub fn reference(
+        &self,
+        width: usize,
+        first_log_frame: &[f32],
+        t0_us: f64,
+    ) -> Result<esim::EsimReference, EventError> {
+        let (on, off) = (self.on.to_vec(), self.off().to_vec());
+        esim::EsimReference::new(width, &on, &off, self.refractory_us, first_log_frame, t0_us)
+    }
 }
 
 fn check_frames(pixels: usize, frames: &[f32]) -> Result<usize, EventError> {

@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::band::BandGenerator;
 use super::esim::EsimReference;
-use super::{Thresholds, pixel_thresholds};
+use super::{Sensor, Thresholds, pixel_thresholds};
 
 /// Window length: divisible by every frame count used, so frame times are whole microseconds.
 const WINDOW_US: u32 = 60_000;
@@ -28,11 +28,10 @@ fn video(w: usize, h: usize, frames: usize, step: f64, seed: u64) -> (Vec<f32>, 
 }
 
 /// Stacks of consecutive windows from the reference: events accumulated per window.
-fn reference_stacks(spec: EventStackSpec, c: &Thresholds, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
+fn reference_stacks(spec: EventStackSpec, sensor: &Sensor, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
     let w = usize::from(spec.sensor_width);
     let pixels = first.len();
-    let c = c.to_vec();
-    let mut esim = EsimReference::new(w, &c, &c, 0.0, first, 0.0).unwrap();
+    let mut esim = sensor.reference(w, first, 0.0).unwrap();
     let dt = f64::from(WINDOW_US) / k as f64;
     let mut stacks = Vec::new();
     for (win, chunk) in frames.chunks_exact(k * pixels).enumerate() {
@@ -49,8 +48,8 @@ fn reference_stacks(spec: EventStackSpec, c: &Thresholds, first: &[f32], frames:
     stacks
 }
 
-fn band_stacks(spec: EventStackSpec, c: &Thresholds, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
-    let mut band = BandGenerator::new(spec, c.clone(), first).unwrap();
+fn band_stacks(spec: EventStackSpec, sensor: &Sensor, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
+    let mut band = BandGenerator::new(spec, sensor.clone(), first).unwrap();
     frames
         .chunks_exact(k * first.len())
         .map(|chunk| {
@@ -71,7 +70,7 @@ proptest! {
         // Frames per window: a multiple of the bin count, dividing the window into whole microseconds.
         let k = 4 * usize::from(bins);
         let spec = EventStackSpec { sensor_width: w as u16, sensor_height: h as u16, downsample: 2, bins, window_us: WINDOW_US };
-        let c = pixel_thresholds(w * h, 0.2, mismatch, seed ^ 1).unwrap();
+        let c = pixel_thresholds(w * h, 0.2, mismatch, seed ^ 1).unwrap().into();
         let (first, frames) = video(w, h, 3 * k, step, seed);
         let reference = reference_stacks(spec, &c, &first, &frames, k);
         let band = band_stacks(spec, &c, &first, &frames, k);
@@ -79,19 +78,48 @@ proptest! {
         prop_assert!(events > 0);
         prop_assert_eq!(band, reference);
     }
+
+    /// The same with separate ON and OFF thresholds (the counting form) and a refractory period, alone
+    /// and together.
+    #[test]
+    fn options_equal_reference_plus_accumulator(
+        seed in any::<u64>(),
+        step in 0.05f64..1.5,
+        bins in 1u16..6,
+        mismatch in 0.0f64..0.05,
+        off in prop::option::of(0.1f64..0.4),
+        refractory_us in prop::option::of(100.0f64..3000.0),
+    ) {
+        let (w, h) = (13usize, 11usize);
+        let k = 4 * usize::from(bins);
+        let spec = EventStackSpec { sensor_width: w as u16, sensor_height: h as u16, downsample: 2, bins, window_us: WINDOW_US };
+        let sensor = Sensor::seeded(w * h, (0.2, off), mismatch, refractory_us.unwrap_or(0.0), seed ^ 1).unwrap();
+        let (first, frames) = video(w, h, 3 * k, step, seed);
+        let reference = reference_stacks(spec, &sensor, &first, &frames, k);
+        let band = band_stacks(spec, &sensor, &first, &frames, k);
+        prop_assert_eq!(BandGenerator::new(spec, sensor.clone(), &first).unwrap().counts_levels(), off.is_some());
+        prop_assert_eq!(&band, &reference);
+        let plain = band_stacks(spec, &pixel_thresholds(w * h, 0.2, mismatch, seed ^ 1).unwrap().into(), &first, &frames, k);
+        let events = |s: &[Vec<u16>]| s.iter().flatten().map(|&v| u64::from(v)).sum::<u64>();
+        if off.is_none() {
+            // The levels move through dropped events, so the period only ever removes events.
+            prop_assert!(events(&band) <= events(&plain));
+        }
+    }
 }
 
 #[test]
 fn one_long_window_equals_the_sum_of_consecutive_windows() {
     let (w, h) = (9usize, 7usize);
+    // Three windows of 20 frames, or one of 60 frames and three times as long: the same frame times.
     let spec = |bins: u16| EventStackSpec {
         sensor_width: w as u16,
         sensor_height: h as u16,
         downsample: 1,
         bins,
-        window_us: WINDOW_US,
+        window_us: WINDOW_US * if bins == 1 { 3 } else { 1 },
     };
-    let c = pixel_thresholds(w * h, 0.15, 0.02, 3).unwrap();
+    let c = Sensor::seeded(w * h, (0.15, Some(0.25)), 0.02, 500.0, 3).unwrap();
     let (first, frames) = video(w, h, 60, 0.4, 77);
     let short = band_stacks(spec(2), &c, &first, &frames, 20);
     let long = band_stacks(spec(1), &c, &first, &frames, 60);
@@ -134,7 +162,7 @@ fn a_moving_textured_edge_fires_on_events_only_where_it_passes() {
     let first = image(10.0);
     let frames: Vec<f32> = (1..=k).flat_map(|i| image(10.0 + 0.5 * i as f64)).collect();
     let c = pixel_thresholds(w * h, 0.2, 0.0, 0).unwrap();
-    let mut band = BandGenerator::new(spec, c, &first).unwrap();
+    let mut band = BandGenerator::new(spec, c.into(), &first).unwrap();
     let mut counts = vec![0u16; spec.len()];
     band.window(&frames, &mut counts).unwrap();
     for p in 0..w * h {
@@ -154,17 +182,23 @@ fn a_moving_textured_edge_fires_on_events_only_where_it_passes() {
 fn bad_inputs_are_errors() {
     let spec = EventStackSpec { sensor_width: 4, sensor_height: 2, downsample: 1, bins: 2, window_us: WINDOW_US };
     let c = vec![0.2; 8];
-    let per_pixel = Thresholds::PerPixel(c.clone());
+    let per_pixel = Sensor::from(Thresholds::PerPixel(c.clone()));
     assert!(BandGenerator::new(spec, per_pixel.clone(), &[0.0; 7]).is_err());
-    assert!(BandGenerator::new(spec, Thresholds::PerPixel(vec![0.0; 8]), &[0.0; 8]).is_err());
-    assert!(BandGenerator::new(spec, Thresholds::Uniform { pixels: 8, contrast: -0.2 }, &[0.0; 8]).is_err());
-    assert!(BandGenerator::new(spec, Thresholds::Uniform { pixels: 7, contrast: 0.2 }, &[0.0; 8]).is_err());
+    assert!(BandGenerator::new(spec, Thresholds::PerPixel(vec![0.0; 8]).into(), &[0.0; 8]).is_err());
+    assert!(BandGenerator::new(spec, Thresholds::Uniform { pixels: 8, contrast: -0.2 }.into(), &[0.0; 8]).is_err());
+    assert!(BandGenerator::new(spec, Thresholds::Uniform { pixels: 7, contrast: 0.2 }.into(), &[0.0; 8]).is_err());
+    let bad_off = Sensor { off: Some(Thresholds::Uniform { pixels: 8, contrast: 0.0 }), ..per_pixel.clone() };
+    assert!(matches!(BandGenerator::new(spec, bad_off, &[0.0; 8]), Err(super::EventError::Contrast(_))));
+    let bad_refractory = Sensor { refractory_us: f64::NAN, ..per_pixel.clone() };
+    assert!(BandGenerator::new(spec, bad_refractory, &[0.0; 8]).is_err());
     let mut band = BandGenerator::new(spec, per_pixel, &[0.0; 8]).unwrap();
     let mut counts = vec![0u16; spec.len()];
     assert!(band.window(&[0.0; 12], &mut counts).is_err());
     let mut nan = [0.0f32; 8];
     nan[5] = f32::NAN;
     assert!(matches!(band.window(&nan, &mut counts), Err(super::EventError::NonFinite(5))));
+    band.frame(&[0.1; 8], 100.0, 0, &mut counts).unwrap();
+    assert!(band.frame(&[0.1; 8], 100.0, 0, &mut counts).is_err(), "a frame must follow the previous one");
     assert!(pixel_thresholds(4, -0.1, 0.0, 0).is_err());
     assert!(EsimReference::new(4, &c, &c, 0.0, &[0.0; 6], 0.0).is_err());
 }
@@ -187,6 +221,23 @@ fn refractory_period_drops_events_but_moves_the_reference() {
 }
 
 #[test]
+fn the_band_generator_applies_the_same_refractory_period() {
+    // The reference test's ramp through the band generator: 3 of 12 crossings in the first interval,
+    // then the single crossing of 1.3.
+    let spec = EventStackSpec { sensor_width: 1, sensor_height: 1, downsample: 1, bins: 1, window_us: 1000 };
+    let sensor = Sensor { refractory_us: 250.0, ..Thresholds::PerPixel(vec![0.1]).into() };
+    let mut band = BandGenerator::new(spec, sensor, &[0.0]).unwrap();
+    let mut counts = vec![0u16; spec.len()];
+    let on = |counts: &[u16]| counts[spec.channel(true, 0)];
+    band.window(&[1.25], &mut counts).unwrap();
+    assert_eq!(on(&counts), 3);
+    band.window(&[1.25], &mut counts).unwrap();
+    assert_eq!(on(&counts), 0);
+    band.window(&[1.31], &mut counts).unwrap();
+    assert_eq!(on(&counts), 1);
+}
+
+#[test]
 fn converting_a_video_matches_the_reference_and_rejects_bad_input() {
     use super::convert::{ConvertOptions, Video, prepare};
     let (w, h, frames) = (10usize, 6usize, 41usize);
@@ -204,6 +255,7 @@ fn converting_a_video_matches_the_reference_and_rejects_bad_input() {
     let video = Video { width: w, height: h, intensity: &intensity, times_us: &times };
     let opts = ConvertOptions {
         contrast: 0.15,
+        contrast_off: None,
         mismatch_sigma: 0.01,
         seed: 4,
         bins: 4,
@@ -212,16 +264,19 @@ fn converting_a_video_matches_the_reference_and_rejects_bad_input() {
         refractory_us: 0.0,
         noise: super::noise::NoiseModel::default(),
     };
-    let prepared = prepare(&video, &opts).unwrap();
-    let (stacks, spec, n) = prepared.stacks(&opts).unwrap();
-    assert_eq!((n, stacks.len()), (2, 2 * spec.len()));
-    let events = prepared.events(&opts).unwrap();
-    assert!(!events.is_empty());
-    for win in 0..n {
-        let mut counts = vec![0u16; spec.len()];
-        let mut st = EventStack::new(spec, 5_000 + 20_000 * win as u64, &mut counts).unwrap();
-        st.extend(&events);
-        assert_eq!(&stacks[win * spec.len()..(win + 1) * spec.len()], &counts[..], "window {win}");
+    let with_options = ConvertOptions { contrast_off: Some(0.22), refractory_us: 1500.0, ..opts };
+    for opts in [opts, with_options] {
+        let prepared = prepare(&video, &opts).unwrap();
+        let (stacks, spec, n) = prepared.stacks(&opts).unwrap();
+        assert_eq!((n, stacks.len()), (2, 2 * spec.len()));
+        let events = prepared.events().unwrap();
+        assert!(!events.is_empty());
+        for win in 0..n {
+            let mut counts = vec![0u16; spec.len()];
+            let mut st = EventStack::new(spec, 5_000 + 20_000 * win as u64, &mut counts).unwrap();
+            st.extend(&events);
+            assert_eq!(&stacks[win * spec.len()..(win + 1) * spec.len()], &counts[..], "window {win}, {opts:?}");
+        }
     }
     let bad_times: Vec<u64> = times.iter().map(|&t| if t == 9_000 { 7_000 } else { t }).collect();
     let err = prepare(&Video { times_us: &bad_times, ..video }, &opts).unwrap_err().to_string();
@@ -279,7 +334,7 @@ fn eight_bit_videos_differ_only_by_level_ties() {
                 counts
             })
             .collect();
-        let band = band_stacks(spec, &Thresholds::PerPixel(c.clone()), &first, &frames, k);
+        let band = band_stacks(spec, &Thresholds::PerPixel(c.clone()).into(), &first, &frames, k);
         let total: u64 = reference.iter().flatten().map(|&v| u64::from(v)).sum();
         let diff: u64 =
             reference.iter().flatten().zip(band.iter().flatten()).map(|(&a, &b)| u64::from(a.abs_diff(b))).sum();
@@ -306,7 +361,7 @@ fn bands_beyond_i16_widen_the_storage_and_still_match_the_reference() {
         }
         frames.extend_from_slice(&cur);
     }
-    let c = Thresholds::Uniform { pixels: w * h, contrast: 0.001 };
+    let c = Sensor::from(Thresholds::Uniform { pixels: w * h, contrast: 0.001 });
     let reference = reference_stacks(spec, &c, &first, &frames, k);
     let mut band = BandGenerator::new(spec, c, &first).unwrap();
     let mut stacks = Vec::new();
