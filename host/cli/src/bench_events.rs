@@ -11,11 +11,9 @@ use std::time::Instant;
 use anyhow::{Result, ensure};
 use clap::Args;
 use evpilot_core::event_stack::{EventStack, EventStackSpec};
-use evpilot_sim::events::Sensor;
 use evpilot_sim::events::band::BandGenerator;
 use evpilot_sim::events::esim::EsimReference;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use evpilot_sim::events::{Sensor, random_walk_video};
 use rayon::prelude::*;
 
 use crate::alloc_meter::peak_during;
@@ -59,16 +57,7 @@ pub fn events(args: &BenchEventsArgs) -> Result<()> {
     let spec = EventStackSpec::paper(args.bins, WINDOW_US);
     let (w, h) = (usize::from(spec.sensor_width), usize::from(spec.sensor_height));
     let pixels = w * h;
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let first: Vec<f32> = (0..pixels).map(|_| rng.random_range(-3.0..0.0)).collect();
-    let mut cur = first.clone();
-    let mut frames = Vec::with_capacity(args.frames * pixels);
-    for _ in 0..args.frames {
-        for v in &mut cur {
-            *v += (rng.random_range(-1.0..1.0) * args.step * 3f64.sqrt()) as f32;
-        }
-        frames.extend_from_slice(&cur);
-    }
+    let (first, frames) = random_walk_video(pixels, args.frames, -3.0..0.0, args.step * 3f64.sqrt(), 1);
     let sensor = Sensor::seeded(pixels, (args.contrast, args.contrast_off), 0.0, args.refractory_us, 0)?;
     // The reference takes one threshold per pixel and polarity, shared by all its environments.
     let (c_on, c_off) = (sensor.on.to_vec(), sensor.off().to_vec());

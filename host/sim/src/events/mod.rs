@@ -10,7 +10,7 @@ mod lanes;
 pub mod noise;
 mod refractory;
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use thiserror::Error;
@@ -191,6 +191,29 @@ impl Sensor {
         let (on, off) = (self.on.to_vec(), self.off().to_vec());
         esim::EsimReference::new(width, &on, &off, self.refractory_us, first_log_frame, t0_us)
     }
+}
+
+/// A seeded synthetic log-intensity video for tests and benchmarks: `pixels` pixels starting uniform in
+/// `first_log`, then `frames` frames in which each pixel takes a uniform step in `±step_log`. Returns the
+/// first frame and the `frames` frames after it.
+pub fn random_walk_video(
+    pixels: usize,
+    frames: usize,
+    first_log: std::ops::Range<f32>,
+    step_log: f64,
+    seed: u64,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let first: Vec<f32> = (0..pixels).map(|_| rng.random_range(first_log.clone())).collect();
+    let mut cur = first.clone();
+    let mut out = Vec::with_capacity(frames * pixels);
+    for _ in 0..frames {
+        for v in &mut cur {
+            *v += (rng.random_range(-1.0..1.0) * step_log) as f32;
+        }
+        out.extend_from_slice(&cur);
+    }
+    (first, out)
 }
 
 fn check_frames(pixels: usize, frames: &[f32]) -> Result<usize, EventError> {

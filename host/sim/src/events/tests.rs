@@ -7,24 +7,14 @@ use rand_chacha::ChaCha8Rng;
 
 use super::band::BandGenerator;
 use super::esim::EsimReference;
-use super::{Sensor, Thresholds, pixel_thresholds};
+use super::{Sensor, Thresholds, pixel_thresholds, random_walk_video};
 
 /// Window length: divisible by every frame count used, so frame times are whole microseconds.
 const WINDOW_US: u32 = 60_000;
 
 /// A random continuous log-intensity video: per-pixel random walks, `frames` frames after the first.
 fn video(w: usize, h: usize, frames: usize, step: f64, seed: u64) -> (Vec<f32>, Vec<f32>) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let first: Vec<f32> = (0..w * h).map(|_| rng.random_range(-2.0..0.0)).collect();
-    let mut cur = first.clone();
-    let mut out = Vec::with_capacity(frames * w * h);
-    for _ in 0..frames {
-        for v in &mut cur {
-            *v += (rng.random_range(-1.0..1.0) * step) as f32;
-        }
-        out.extend_from_slice(&cur);
-    }
-    (first, out)
+    random_walk_video(w * h, frames, -2.0..0.0, step, seed)
 }
 
 /// Stacks of consecutive windows from the reference: events accumulated per window.
