@@ -33,6 +33,9 @@ pub struct EventCameraConfig {
     pub hfov_deg: f64,
     /// Up-tilt of the optical axis, degrees.
     pub tilt_up_deg: f64,
+    /// Optical centre in the body frame (x forward, y left, z up), m; absent: the centre of mass.
+    #[serde(skip_serializing_if = "is_origin")]
+    pub mount_offset_body_m: [f64; 3],
     /// Integer divisor of event coordinates (paper: 3, 640×480 → 213×160).
     pub downsample: u16,
     /// Temporal bins per control step (channels = 2 × bins).
@@ -56,6 +59,12 @@ pub struct EventCameraConfig {
     pub band_range_m: f64,
 }
 
+/// Whether a mounting offset is zero (then it is left out of the resolved config, whose hash it would
+/// otherwise change for runs that never set it).
+fn is_origin(offset: &[f64; 3]) -> bool {
+    offset.iter().all(|&v| v == 0.0)
+}
+
 impl Default for EventCameraConfig {
     fn default() -> Self {
         Self {
@@ -63,6 +72,7 @@ impl Default for EventCameraConfig {
             height_px: 480,
             hfov_deg: 90.0,
             tilt_up_deg: 0.0,
+            mount_offset_body_m: [0.0; 3],
             downsample: 3,
             bins: 2,
             frames_per_step: 8,
@@ -79,7 +89,7 @@ impl Default for EventCameraConfig {
 impl EventCameraConfig {
     /// The pinhole camera.
     pub fn camera(&self) -> Camera {
-        Camera::new(self.width_px, self.height_px, self.hfov_deg, self.tilt_up_deg, [0.0; 3])
+        Camera::new(self.width_px, self.height_px, self.hfov_deg, self.tilt_up_deg, self.mount_offset_body_m)
     }
 
     /// The event-stack spec of one control step of `control_dt_s`.
@@ -105,6 +115,9 @@ impl EventCameraConfig {
             if !(8..=4096).contains(&v) {
                 return Err(oor(field, v as f64, "8 ..= 4096"));
             }
+        }
+        if let Some(&v) = self.mount_offset_body_m.iter().find(|v| !(v.is_finite() && v.abs() <= 1.0)) {
+            return Err(oor("sim.camera.mount_offset_body_m", v, "[-1, 1] per axis"));
         }
         if !(self.hfov_deg > 1.0 && self.hfov_deg < 179.0) {
             return Err(oor("sim.camera.hfov_deg", self.hfov_deg, "(1, 179)"));
@@ -315,6 +328,26 @@ mod tests {
     use crate::config::SimConfig;
     use crate::env::{Env, EnvModel, Scenario};
     use crate::forest::Tree;
+
+    #[test]
+    fn options_left_unset_stay_out_of_the_resolved_config() {
+        // Run identities hash the resolved config: options added later must not change it when unset.
+        let unset = toml::to_string(&EventCameraConfig::default()).unwrap();
+        for key in ["contrast_off", "refractory_us", "mount_offset_body_m"] {
+            assert!(!unset.contains(key), "{key} in {unset}");
+        }
+        let set = EventCameraConfig {
+            contrast_off: Some(0.3),
+            refractory_us: Some(100.0),
+            mount_offset_body_m: [0.1, 0.0, 0.02],
+            ..EventCameraConfig::default()
+        };
+        let text = toml::to_string(&set).unwrap();
+        assert_eq!(toml::from_str::<EventCameraConfig>(&text).unwrap(), set);
+        assert!(EventCameraConfig { mount_offset_body_m: [2.0, 0.0, 0.0], ..set.clone() }.validate().is_err());
+        assert!(EventCameraConfig { contrast_off: Some(0.0), ..set.clone() }.validate().is_err());
+        assert!(EventCameraConfig { refractory_us: Some(-1.0), ..set }.validate().is_err());
+    }
 
     fn small() -> EventCameraConfig {
         EventCameraConfig { width_px: 96, height_px: 72, frames_per_step: 4, ..Default::default() }

@@ -15,10 +15,11 @@ fn pose(x: f64, y: f64, z: f64, yaw: f64) -> QuadState<f64> {
 #[test]
 fn a_tree_at_known_distance_has_its_projected_width() {
     let world = WorldConfig::default();
-    for (dist, r) in [(5.0, 0.4), (10.0, 0.3), (20.0, 0.5)] {
-        let tree = Tree { x_m: 50.0 + dist, y_m: 50.0, radius_m: r };
+    // A camera mounted 0.3 m ahead of the centre of mass sees a tree 0.3 m farther off the same.
+    for (dist, r, ahead) in [(5.0, 0.4, 0.0), (10.0, 0.3, 0.0), (20.0, 0.5, 0.0), (5.0, 0.4, 0.3)] {
+        let tree = Tree { x_m: 50.0 + ahead + dist, y_m: 50.0, radius_m: r };
         let scene = Scene::new(&Forest::from_trees(&world, vec![tree]), 2.0, 150.0, 1);
-        let cam = Camera::dvxplorer();
+        let cam = Camera::new(640, 480, 90.0, 0.0, [ahead, 0.0, 0.0]);
         let mut img = vec![0.0f32; cam.width * cam.height];
         let mut depth = vec![0.0f32; cam.width * cam.height];
         render(&cam, &scene, &pose(50.0, 50.0, 2.0, 0.0), &mut img, Some(&mut depth));
