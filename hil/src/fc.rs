@@ -92,6 +92,14 @@ impl SimulatedFc {
         }
     }
 
+    /// Takes a whole set of channels received at `now_ms` from a receiver that is not MSP (the SITL's
+    /// `rc_packet`); channels past the FC's count are ignored.
+    pub fn receive_channels(&mut self, channels_us: &[u16], now_ms: u32) {
+        let n = channels_us.len().min(MAX_RC_CHANNELS);
+        self.channels[..n].copy_from_slice(&channels_us[..n]);
+        self.last_frame_ms = Some(now_ms);
+    }
+
     fn channel(&self, which: Channel) -> u16 {
         self.cfg.order.iter().position(|&c| c == which).map_or(1500, |i| self.channels[i])
     }

@@ -244,18 +244,45 @@ impl QuadModel {
     /// One substep: rate controller, rotor lag, RK4 (see the module docs).
     #[inline(always)]
     pub fn substep<T: Real>(&self, state: &mut QuadState<T>, cmd: &Ctbr<T>) {
-        let thrust_des = self.rate_controller(state, cmd);
+        let omega_des = self.rotor_setpoints_rad_s(state, cmd);
+        self.substep_rotors(state, omega_des);
+    }
+
+    /// The rotor speeds the low-level controller (body-rate P controller and mixer) commands for `cmd`
+    /// in `state`, within the motor range, rad/s.
+    #[inline(always)]
+    pub fn rotor_setpoints_rad_s<T: Real>(&self, state: &QuadState<T>, cmd: &Ctbr<T>) -> [T; 4] {
+        self.rate_controller(state, cmd).map(|f| self.omega_of_thrust_t(f))
+    }
+
+    /// One substep driven by rotor speed setpoints (an ESC's, e.g. from an external flight
+    /// controller's mixer): first-order lag towards `omega_des_rad_s`, clamped to the motor range, then
+    /// RK4 with the resulting thrusts.
+    #[inline(always)]
+    pub fn substep_rotors<T: Real>(&self, state: &mut QuadState<T>, omega_des_rad_s: [T; 4]) {
         let keep = T::splat(self.motor_keep);
         let follow = T::splat(1.0 - self.motor_keep);
         let (lo, hi) = (T::splat(self.omega_min_rad_s), T::splat(self.omega_max_rad_s));
         let mut thrust_n = [T::splat(0.0); 4];
         for i in 0..4 {
-            let w_des = self.omega_of_thrust_t(thrust_des[i]);
-            let w = (keep * state.motor_omega_rad_s[i] + follow * w_des).max(lo).min(hi);
+            let w = (keep * state.motor_omega_rad_s[i] + follow * omega_des_rad_s[i]).max(lo).min(hi);
             state.motor_omega_rad_s[i] = w;
             thrust_n[i] = self.thrust_of_omega_t(w);
         }
         self.integrate(state, thrust_n, self.substep_s);
+    }
+
+    /// The rotors' speed range `(min, max)`, rad/s.
+    pub fn omega_range_rad_s(&self) -> (f64, f64) {
+        (self.omega_min_rad_s, self.omega_max_rad_s)
+    }
+
+    /// Rotor positions in the body frame (x forward, y left), m, and yaw reaction-torque signs (+1:
+    /// the rotor spins clockwise seen from above), in rotor order.
+    pub fn rotor_layout(&self) -> ([[f64; 2]; 4], [f64; 4]) {
+        let xy = std::array::from_fn(|i| [-self.allocation[2][i], self.allocation[1][i]]);
+        let sign = std::array::from_fn(|i| self.allocation[3][i].signum());
+        (xy, sign)
     }
 
     /// Desired rotor thrusts of the body-rate P controller, clamped to the motor range, N.

@@ -345,6 +345,23 @@ impl Env {
         Ok(self.model.finish_step(&self.quad, prev, action, &mut self.state, &mut self.obs))
     }
 
+    /// Applies one control period whose rotor speed setpoints come from outside, substep by substep
+    /// (an external flight controller's mixer, e.g. Betaflight SITL): `rotors(state)` gives the
+    /// setpoints, rad/s, for the substep that starts in `state`. `action` is what the policy commanded
+    /// (for the reward and the next observation's previous action).
+    pub fn step_rotors<E>(
+        &mut self,
+        action: [f32; 4],
+        mut rotors: impl FnMut(&QuadState<f64>) -> Result<[f64; 4], E>,
+    ) -> Result<StepOutcome, E> {
+        let prev = self.quad.pos_world_m;
+        for _ in 0..self.model.quad.n_substeps {
+            let omega_des = rotors(&self.quad)?;
+            self.model.quad.substep_rotors(&mut self.quad, omega_des);
+        }
+        Ok(self.model.finish_step(&self.quad, prev, action, &mut self.state, &mut self.obs))
+    }
+
     /// The current observation (layout in [`crate::observation`]).
     pub fn observation(&self) -> &[f32] {
         &self.obs
