@@ -97,6 +97,12 @@ impl SitlBridge {
         Ok(Self { cfg, addrs, out, motors, order })
     }
 
+    /// This bridge sending to a flight controller at other state and RC addresses (for an FC bound
+    /// after the bridge, to the bridge's motor port).
+    pub fn retarget(self, fc_state: SocketAddr, fc_rc: SocketAddr) -> Self {
+        Self { addrs: SitlAddrs { fc_state, fc_rc, ..self.addrs }, ..self }
+    }
+
     /// The addresses in use (the motor port resolved if it was 0).
     pub fn addrs(&self) -> SitlAddrs {
         self.addrs
@@ -280,42 +286,21 @@ fn arming_channels(mapper: &RcMapper, armed: bool) -> [u16; evpilot_core::rc::RC
 
 #[cfg(test)]
 mod tests {
-    use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, Ordering};
-
     use evpilot_sim::controller::HoverAndGo;
     use evpilot_sim::{DoneReason, SimConfig, testset};
 
     use super::*;
     use crate::closed_loop::fly_msp;
     use crate::link::LinkFaults;
-    use crate::sitl_fc::{SitlFc, SitlFcStats};
-
-    /// A bridge and our simulated FC on loopback ports, the FC serving in a thread until `stop`.
-    fn bridged(m: &EnvModel) -> (SitlBridge, Arc<AtomicBool>, std::thread::JoinHandle<std::io::Result<SitlFcStats>>) {
-        let any = SocketAddr::from(([127, 0, 0, 1], 0));
-        let bridge =
-            SitlBridge::bind(m, SitlAddrs { fc_state: any, fc_rc: any, motors: any }, BridgeConfig::default()).unwrap();
-        let (fc_cfg, _) = default_fc(m);
-        let mut fc = SitlFc::bind(fc_cfg, &m.quad, Conventions::default(), (any, any), bridge.addrs().motors).unwrap();
-        let (fc_state, fc_rc) = fc.addrs().unwrap();
-        let bridge = SitlBridge { addrs: SitlAddrs { fc_state, fc_rc, ..bridge.addrs() }, ..bridge };
-        let stop = Arc::new(AtomicBool::new(false));
-        let server = {
-            let stop = Arc::clone(&stop);
-            std::thread::spawn(move || fc.serve(&stop))
-        };
-        (bridge, stop, server)
-    }
+    use crate::sitl_fc::LoopbackSitl;
 
     #[test]
     fn the_sitl_protocol_flies_like_msp_to_the_same_simulated_fc() {
         let m = EnvModel::new(SimConfig::default()).unwrap();
-        let (bridge, stop, server) = bridged(&m);
+        let sitl = LoopbackSitl::start(&m, BridgeConfig::default()).unwrap();
         let t = testset::test_forests()[0];
-        let run = bridge.fly(&m, testset::scenario(&m, &t), &mut HoverAndGo::default()).unwrap();
-        stop.store(true, Ordering::Relaxed);
-        let fc_stats = server.join().unwrap().unwrap();
+        let run = sitl.bridge().fly(&m, testset::scenario(&m, &t), &mut HoverAndGo::default()).unwrap();
+        let fc_stats = sitl.finish().unwrap();
         let msp = fly_msp(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, &mut HoverAndGo::default()).unwrap();
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
         assert_eq!(fc_stats.state_packets, run.state_packets);
@@ -355,12 +340,11 @@ mod tests {
         cfg.task.max_steps = 40;
         (cfg.camera.width_px, cfg.camera.height_px) = (96, 72);
         let m = EnvModel::new(cfg).unwrap();
-        let (bridge, stop, server) = bridged(&m);
+        let sitl = LoopbackSitl::start(&m, BridgeConfig::default()).unwrap();
         let t = testset::test_forests()[1];
         let mut pilot = CountingHover { hover: m.hover_action(), events: 0 };
-        let (run, steps_s) = bridge.fly_events(&m, testset::scenario(&m, &t), 7, &mut pilot).unwrap();
-        stop.store(true, Ordering::Relaxed);
-        server.join().unwrap().unwrap();
+        let (run, steps_s) = sitl.bridge().fly_events(&m, testset::scenario(&m, &t), 7, &mut pilot).unwrap();
+        sitl.finish().unwrap();
         let sitl_events = pilot.events;
         let msp =
             crate::closed_loop::fly_msp_events(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, 7, &mut pilot)

@@ -7,13 +7,20 @@
 
 use std::io::{self, ErrorKind};
 use std::net::{SocketAddr, UdpSocket};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
 use std::time::Duration;
 
 use evpilot_sim::dynamics::{QuadModel, QuadState};
 
+use evpilot_sim::EnvModel;
+
+use crate::HilError;
+use crate::closed_loop::default_fc;
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::sitl::{Conventions, FDM_PACKET_LEN, FdmPacket, MotorOrder, RC_PACKET_LEN, RcPacket};
+use crate::sitl_bridge::{BridgeConfig, SitlAddrs, SitlBridge};
 
 /// What a served session saw.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -122,5 +129,57 @@ impl SitlFc {
         let cmd = self.fc.update(now_ms, &quad);
         let omega = self.model.rotor_setpoints_rad_s(&quad, &cmd);
         self.order.servo_of(omega, self.model.omega_range_rad_s())
+    }
+}
+
+/// A bridge and our simulated FC on free loopback ports, the FC serving in its own thread until this
+/// is dropped: the whole SITL loop without Betaflight.
+pub struct LoopbackSitl {
+    bridge: SitlBridge,
+    stop: Arc<AtomicBool>,
+    server: Option<JoinHandle<io::Result<SitlFcStats>>>,
+}
+
+impl LoopbackSitl {
+    /// Starts the FC with `model`'s default settings ([`default_fc`]).
+    pub fn start(model: &EnvModel, cfg: BridgeConfig) -> Result<Self, HilError> {
+        let any = SocketAddr::from(([127, 0, 0, 1], 0));
+        let io = |e: io::Error| HilError::Process(format!("simulated SITL FC: {e}"));
+        let unbound = SitlBridge::bind(model, SitlAddrs { fc_state: any, fc_rc: any, motors: any }, cfg)?;
+        let (fc_cfg, _) = default_fc(model);
+        let mut fc =
+            SitlFc::bind(fc_cfg, &model.quad, cfg.conventions, (any, any), unbound.addrs().motors).map_err(io)?;
+        let (fc_state, fc_rc) = fc.addrs().map_err(io)?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let server = {
+            let stop = Arc::clone(&stop);
+            std::thread::spawn(move || fc.serve(&stop))
+        };
+        Ok(Self { bridge: unbound.retarget(fc_state, fc_rc), stop, server: Some(server) })
+    }
+
+    /// The bridge to fly through.
+    pub fn bridge(&self) -> &SitlBridge {
+        &self.bridge
+    }
+
+    /// Stops the FC and returns what it saw.
+    pub fn finish(mut self) -> Result<SitlFcStats, HilError> {
+        self.stop.store(true, Ordering::Relaxed);
+        let server = self.server.take().ok_or_else(|| HilError::Process("simulated SITL FC already stopped".into()))?;
+        server
+            .join()
+            .map_err(|_| HilError::Process("simulated SITL FC panicked".into()))?
+            .map_err(|e| HilError::Process(format!("simulated SITL FC: {e}")))
+    }
+}
+
+impl Drop for LoopbackSitl {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(server) = self.server.take() {
+            // The FC's own error, if any, was the flight's; nothing is left to report it to here.
+            let _ = server.join();
+        }
     }
 }

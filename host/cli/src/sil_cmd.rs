@@ -16,6 +16,9 @@ use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::{EventPolicy, fly_msp_events};
 use evpilot_hil::link::LinkFaults;
 use evpilot_hil::process::{FcProtocol, ProcessFaults, ProcessSetup, fly_process};
+use evpilot_hil::sitl::{Conventions, GyroYaw, PositionField};
+use evpilot_hil::sitl_bridge::{BridgeConfig, SitlAddrs, SitlBridge};
+use evpilot_hil::sitl_fc::LoopbackSitl;
 use evpilot_learn::LearnError;
 use evpilot_learn::eval::{self, EvalReport};
 use evpilot_learn::event_pilot::EventPilot;
@@ -55,10 +58,24 @@ pub struct SilArgs {
     /// Process-level mode without holding 50 Hz (as fast as the companion answers).
     #[arg(long)]
     pub no_real_time: bool,
-    /// Process-level mode: the flight controller — `msp` (Betaflight-style; state over UDP) or
-    /// `mavlink` (PX4-style; it streams the state).
-    #[arg(long, default_value = "msp", value_parser = ["msp", "mavlink"])]
+    /// The flight controller. Process-level mode: `msp` (Betaflight-style; state over UDP) or
+    /// `mavlink` (PX4-style; it streams the state). In-process: `msp` (the simulated FC), or the
+    /// Betaflight SITL protocol — `betaflight-sitl` (a SITL binary you built with `make TARGET=SITL`
+    /// and started; see docs/sil.md) or `sitl-sim` (our simulated FC behind the same UDP protocol).
+    #[arg(long, default_value = "msp", value_parser = ["msp", "mavlink", "betaflight-sitl", "sitl-sim"])]
     pub fc: String,
+    /// `--fc betaflight-sitl`: the SITL's address (state to port 9003, RC to 9004; it sends motors
+    /// to port 9002 here).
+    #[arg(long, default_value = "127.0.0.1")]
+    pub sitl_host: std::net::IpAddr,
+    /// `--fc betaflight-sitl`: how the build reads the gyro's yaw — `legacy` (Betaflight's default)
+    /// or `gazebo` (builds with ENABLE_GAZEBO_BRIDGE).
+    #[arg(long, default_value = "legacy", value_parser = ["legacy", "gazebo"])]
+    pub sitl_gyro_yaw: String,
+    /// `--fc betaflight-sitl`: the position field — `geodetic` (virtual-GPS builds, the default
+    /// with USE_GPS) or `ned` (metres from the start).
+    #[arg(long, default_value = "geodetic", value_parser = ["geodetic", "ned"])]
+    pub sitl_position: String,
 }
 
 /// Per-step latency of the blob's policy step in the loop, ms.
@@ -307,6 +324,101 @@ pub fn sil_process(
     })
 }
 
+/// What `evpilot sil --fc betaflight-sitl|sitl-sim` measured (`<fc>/summary.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SitlSummary {
+    /// The blob flown.
+    pub blob: String,
+    /// The flight controller: `betaflight-sitl at ADDR` or `sitl-sim`.
+    pub fc: String,
+    /// The blob through the SITL protocol.
+    pub fixed: EvalReport,
+    /// The blob's policy step in the loop.
+    pub latency: StepLatency,
+    /// State packet → motor packet, over all flights.
+    pub round_trip: StepLatency,
+    /// State packets sent (arming holds included).
+    pub state_packets: u64,
+}
+
+/// Where a SITL-protocol flight controller comes from.
+pub enum SitlFcSource {
+    /// A Betaflight SITL binary at these addresses.
+    Betaflight(SitlAddrs),
+    /// Our simulated FC behind the protocol, started on loopback for each flight.
+    Simulated,
+}
+
+/// Flies the blob at `blob_path` (its float student at `checkpoint` gives the observation layout)
+/// through the Betaflight SITL protocol on the 20 test forests, one at a time: the blob in-process,
+/// its commands as RC packets, the FC's motor packets driving the rotors; reports and plots into `out`.
+pub fn sil_sitl(
+    cfg: &PipelineConfig,
+    (blob_path, checkpoint): (&Path, &Path),
+    source: &SitlFcSource,
+    bridge_cfg: BridgeConfig,
+    out: &Path,
+) -> Result<SitlSummary> {
+    let bytes = std::fs::read(blob_path).with_context(|| format!("reading {}", blob_path.display()))?;
+    let blob = Blob::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: not a valid blob ({e:?})", blob_path.display()))?;
+    let model = EnvModel::new(cfg.sim.clone())?;
+    let vector_obs = EventPilot::load(checkpoint)?.student().vector_obs_indices();
+    let cases = eval::paper_cases();
+    let betaflight = match source {
+        SitlFcSource::Betaflight(addrs) => {
+            let b = SitlBridge::bind(&model, *addrs, bridge_cfg).map_err(learn_error)?;
+            if b.motors_reversed() {
+                tracing::warn!("the rotors spin opposite to Betaflight's default: set yaw_motors_reversed = ON");
+            }
+            Some(b)
+        }
+        SitlFcSource::Simulated => None,
+    };
+    let measured = Mutex::new((Vec::new(), Vec::new(), 0u64));
+    let fly = |case: &eval::EvalCase, scenario| {
+        let mut arena = vec![0i8; blob.arena_len];
+        let mut pilot =
+            BlobPilot::new(blob.clone(), &mut arena, model.quad.scaling, vector_obs.clone()).map_err(learn_error)?;
+        let simulated = match &betaflight {
+            Some(_) => None,
+            None => Some(LoopbackSitl::start(&model, bridge_cfg).map_err(learn_error)?),
+        };
+        let bridge = betaflight
+            .as_ref()
+            .or(simulated.as_ref().map(LoopbackSitl::bridge))
+            .ok_or_else(|| LearnError::Data { path: out.into(), why: "no SITL bridge".into() })?;
+        let (run, steps_s) = bridge.fly_events(&model, scenario, case.seed, &mut pilot).map_err(learn_error)?;
+        let mut m = measured.lock().map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?;
+        m.0.extend(steps_s);
+        m.1.extend(&run.round_trip_s);
+        m.2 += run.state_packets;
+        Ok((run.samples, run.stats))
+    };
+    let (label, fc) = match source {
+        SitlFcSource::Betaflight(a) => {
+            ("Approx IL student, int8 blob via Betaflight SITL", format!("betaflight-sitl at {}", a.fc_state))
+        }
+        SitlFcSource::Simulated => {
+            ("Approx IL student, int8 blob via the SITL protocol + simulated FC", "sitl-sim".to_owned())
+        }
+    };
+    let bar = progress_bar(cases.len(), "sil: blob via the SITL protocol {bar:30} {pos}/{len} forests [{elapsed}]");
+    // One flight at a time: one flight controller.
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let fixed = pool.install(|| eval::evaluate_with(&model, label, &cases, &fly, Some(out), &|| bar.inc(1)))?;
+    bar.finish_and_clear();
+    fixed.write(out)?;
+    let (steps, round_trips, state_packets) = measured.into_inner().unwrap_or_default();
+    Ok(SitlSummary {
+        blob: blob_path.display().to_string(),
+        fc,
+        fixed,
+        latency: StepLatency::of(steps),
+        round_trip: StepLatency::of(round_trips),
+        state_packets,
+    })
+}
+
 /// Runs `evpilot sil`.
 pub fn run(args: &SilArgs) -> Result<()> {
     let cfg = PipelineConfig::load(&args.config)?;
@@ -317,6 +429,43 @@ pub fn run(args: &SilArgs) -> Result<()> {
         None => crate::export_cmd::default_checkpoint(&run_dir)?,
     };
     let out = args.out.clone().unwrap_or_else(|| run_dir.join("sil-cli"));
+    if matches!(args.fc.as_str(), "betaflight-sitl" | "sitl-sim") {
+        if args.process {
+            bail!(
+                "--fc {} flies the blob in-process; the companion over the SITL's UART is not supported yet",
+                args.fc
+            );
+        }
+        let conventions = Conventions {
+            gyro_yaw: if args.sitl_gyro_yaw == "gazebo" { GyroYaw::GazeboBridge } else { GyroYaw::Legacy },
+            position: if args.sitl_position == "ned" {
+                PositionField::NedMetres
+            } else {
+                Conventions::default().position
+            },
+        };
+        let bridge_cfg = BridgeConfig { conventions, ..BridgeConfig::default() };
+        let source = if args.fc == "sitl-sim" {
+            SitlFcSource::Simulated
+        } else {
+            let at = |port| std::net::SocketAddr::new(args.sitl_host, port);
+            SitlFcSource::Betaflight(SitlAddrs {
+                fc_state: at(evpilot_hil::sitl::PORT_STATE),
+                fc_rc: at(evpilot_hil::sitl::PORT_RC),
+                ..SitlAddrs::default()
+            })
+        };
+        let out = out.join(&args.fc);
+        let s = sil_sitl(&cfg, (&blob, &checkpoint), &source, bridge_cfg, &out)?;
+        write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
+        print!("{}:\n{}", s.fixed.policy, crate::teacher_cmd::summary_lines(&s.fixed));
+        println!(
+            "state packet → motor packet: median {:.3} ms, p99 {:.3} ms over {} packets; blob policy step median {:.3} ms",
+            s.round_trip.median_ms, s.round_trip.p99_ms, s.state_packets, s.latency.median_ms
+        );
+        println!("plots and trajectories: {}/", out.display());
+        return Ok(());
+    }
     if args.process {
         let companion = match &args.companion {
             Some(p) => p.clone(),

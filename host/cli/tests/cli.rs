@@ -276,6 +276,32 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(second.status.success());
     assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 10);
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
+    // The exported blob through the Betaflight SITL protocol, our simulated FC on the other end.
+    let sitl = evpilot(&["sil", "--config", cfg.to_str().unwrap(), "--runs-dir", "runs", "--fc", "sitl-sim"], &d);
+    let out = String::from_utf8_lossy(&sitl.stdout);
+    assert!(sitl.status.success(), "{}", String::from_utf8_lossy(&sitl.stderr));
+    assert!(out.contains("int8 blob via the SITL protocol + simulated FC") && out.contains("state packet"), "{out}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("runs/tiny/sil-cli/sitl-sim/summary.json")).unwrap())
+            .unwrap();
+    assert!(summary["state_packets"].as_u64().unwrap() > 20 * 50, "{summary}");
+    assert!(d.join("runs/tiny/sil-cli/sitl-sim/run19.svg").exists());
+    // No SITL listening: a clear error, not a hang.
+    let none = evpilot(
+        &[
+            "sil",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--runs-dir",
+            "runs",
+            "--fc",
+            "betaflight-sitl",
+            "--sitl-host",
+            "127.0.0.2",
+        ],
+        &d,
+    );
+    assert!(!none.status.success() && String::from_utf8_lossy(&none.stderr).contains("is the SITL running"));
     // The paper experiment on top: every table has every row.
     let exp = || evpilot(&["experiment", "paper", "--config", cfg.to_str().unwrap(), "--runs-dir", "runs"], &d);
     let o = exp();
