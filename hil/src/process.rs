@@ -94,8 +94,22 @@ pub struct ProcessFaults {
     pub stop_state_at_ms: Option<u32>,
     /// From then on the serial link is cut both ways (nothing read, nothing acknowledged).
     pub cut_link_at_ms: Option<u32>,
+    /// Late event datagrams: from then on the camera's datagrams of a period arrive some periods late.
+    pub delay_events: Option<EventDelay>,
     /// Seed of the random faults.
     pub seed: u64,
+}
+
+/// Event datagrams arriving late (network or driver latency): in lockstep a delay is a whole number
+/// of control periods, so the outcome does not depend on the machine's load.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EventDelay {
+    /// From this flight time on, ms.
+    pub from_ms: u32,
+    /// How many periods late a delayed period's datagrams arrive (≥ 1).
+    pub periods: u32,
+    /// Probability that a period's datagrams are delayed (1: always; less: latency jitter).
+    pub prob: f64,
 }
 
 /// Result of one process-level flight.
@@ -413,6 +427,8 @@ pub fn fly_process(
     let (mut late_steps, mut hold_steps, mut released) = (0, 0, false);
     let faults = setup.faults;
     let mut rng = ChaCha8Rng::seed_from_u64(faults.seed);
+    // Event datagrams waiting, each with the tick before which it leaves.
+    let mut late: Vec<(u64, Vec<u8>)> = Vec::new();
     // Time flown, ms, for the faults' schedule.
     let flown_ms = |samples: &Vec<Sample>| (samples.len() as u64 * period_us / 1000) as u32;
     let after = |at: Option<u32>, now: u32| at.is_some_and(|t| now >= t);
@@ -453,6 +469,13 @@ pub fn fly_process(
             }
         }
         if !after(faults.freeze_camera_at_ms, flown) {
+            // This period's datagrams leave now or, delayed, `periods` ticks later.
+            let release_us = match faults.delay_events {
+                Some(d) if released && flown >= d.from_ms && rng.random_bool(d.prob.clamp(0.0, 1.0)) => {
+                    t_us + u64::from(d.periods.max(1)) * period_us
+                }
+                _ => t_us,
+            };
             // The camera's datagrams (an empty one when nothing moved), each maybe lost.
             for chunk in events.chunks(RECORDS_PER_DATAGRAM).chain(events.is_empty().then_some(&[][..])) {
                 bytes.clear();
@@ -460,8 +483,13 @@ pub fn fly_process(
                 if released && faults.drop_events_prob > 0.0 && rng.random_bool(faults.drop_events_prob) {
                     continue;
                 }
-                tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
+                late.push((release_us, bytes.clone()));
             }
+        }
+        let (due, waiting): (Vec<_>, Vec<_>) = late.drain(..).partition(|(at, _)| *at <= t_us);
+        late = waiting;
+        for (_, datagram) in due {
+            tx.send_to(&datagram, &events_to).map_err(io("sending events"))?;
         }
         tx.send_to(&encode_event_record(&EventRecord::Tick(t_us)), &events_to).map_err(io("sending the tick"))?;
         // The companion's answer to this tick.

@@ -235,6 +235,7 @@ impl<'a> Companion<'a> {
             self.cmd_world_mps = cmd;
         }
         self.window.poll(self.io.events.as_mut(), now_us)?;
+        self.window.date_deliveries(now_us);
         let (counts, stats) = self.window.stack(now_us);
         let state = self.tracker.state();
 

@@ -11,7 +11,7 @@ use evpilot_hil::closed_loop::fly_msp_events;
 use evpilot_hil::fc::FcMode;
 use evpilot_hil::link::LinkFaults;
 use evpilot_hil::mav_fc::MavFcMode;
-use evpilot_hil::process::{FcProtocol, ProcessFaults, ProcessRun, ProcessSetup, fly_process};
+use evpilot_hil::process::{EventDelay, FcProtocol, ProcessFaults, ProcessRun, ProcessSetup, fly_process};
 use evpilot_sim::forest::Forest;
 use evpilot_sim::observation::{CMD_BODY, HEIGHT, OMEGA_BODY, PREV_ACTION};
 use evpilot_sim::{DoneReason, EnvModel, Scenario, SimConfig, testset};
@@ -63,6 +63,15 @@ fn a_frozen_camera_or_stale_state_engages_the_companions_failsafe_in_time() {
     let cases = [
         ("frozen", ProcessFaults { freeze_camera_at_ms: Some(100), ..ProcessFaults::default() }, Fault::StaleEvents),
         ("nostate", ProcessFaults { stop_state_at_ms: Some(100), ..ProcessFaults::default() }, Fault::StaleState),
+        // Every datagram from 100 ms on three periods late: the data is stale though datagrams arrive.
+        (
+            "delayed",
+            ProcessFaults {
+                delay_events: Some(EventDelay { from_ms: 100, periods: 3, prob: 1.0 }),
+                ..ProcessFaults::default()
+            },
+            Fault::StaleEvents,
+        ),
     ];
     for (name, faults, fault) in cases {
         let (p, records) = fly_with(&model, name, faults, FcProtocol::Msp);
@@ -119,6 +128,28 @@ fn dropped_event_datagrams_are_harmless() {
         FcProtocol::Msp,
     );
     assert!(records.iter().any(|r| r.events == 0 && r.step > 1), "some windows lost their events");
+    let failsafe: Vec<_> = records
+        .iter()
+        .filter(|r| r.setpoint != SetpointKind::Policy)
+        .map(|r| (r.step, r.fault, r.events_age_ms))
+        .collect();
+    assert!(failsafe.is_empty(), "no failsafe: {failsafe:?}");
+    assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc));
+}
+
+/// Latency jitter: one period in ten has its datagrams arrive a period late. The late events are
+/// rejected (they belong to a past window), and the isolated gaps never trip the failsafe.
+#[test]
+fn event_datagrams_a_period_late_now_and_then_are_harmless() {
+    let model = golden_model();
+    let jitter = EventDelay { from_ms: 0, periods: 1, prob: 0.1 };
+    let (p, records) = fly_with(
+        &model,
+        "jitter",
+        ProcessFaults { delay_events: Some(jitter), seed: 5, ..ProcessFaults::default() },
+        FcProtocol::Msp,
+    );
+    assert!(records.iter().any(|r| r.events_rejected > 0), "some windows received late events");
     let failsafe: Vec<_> = records
         .iter()
         .filter(|r| r.setpoint != SetpointKind::Policy)

@@ -33,7 +33,9 @@ pub struct EventWindow {
     pending: Vec<Event>,
     counts: Vec<u16>,
     last_arrival_us: Option<u64>,
+    /// Since the last dating: whether the source delivered, and the newest event it delivered.
     delivered: bool,
+    newest_delivered_us: Option<u64>,
 }
 
 impl EventWindow {
@@ -45,27 +47,34 @@ impl EventWindow {
             counts: vec![0; spec.len()],
             last_arrival_us: None,
             delivered: false,
+            newest_delivered_us: None,
         }
     }
 
-    /// Polls `source` at `now_us`.
+    /// Polls `source` at `now_us`; [`EventWindow::date_deliveries`] then says whether what came is
+    /// fresh.
     pub fn poll(&mut self, source: &mut dyn EventSource, now_us: u64) -> Result<(), CompanionError> {
+        let before = self.pending.len();
         if source.poll(now_us, &mut self.pending)? {
-            self.last_arrival_us = Some(now_us);
             self.delivered = true;
+            let newest = self.pending[before..].iter().map(|e| e.t_us).max();
+            self.newest_delivered_us = self.newest_delivered_us.max(newest);
         }
         Ok(())
     }
 
-    /// In lockstep: dates the deliveries since the last tick at the tick `now_us` (they belong to the
-    /// window it closes).
+    /// Dates the deliveries since the last dating at `now_us` (in lockstep the tick: they belong to the
+    /// window it closes). They make the camera fresh unless every event they held is older than one
+    /// window: late data (a delayed packet) is not a live camera. A delivery without events (nothing
+    /// moved) counts as fresh.
     pub fn date_deliveries(&mut self, now_us: u64) {
-        if std::mem::take(&mut self.delivered) {
+        let newest = self.newest_delivered_us.take();
+        if std::mem::take(&mut self.delivered) && newest.is_none_or(|t| t + u64::from(self.spec.window_us) >= now_us) {
             self.last_arrival_us = Some(now_us);
         }
     }
 
-    /// When the source last delivered, µs.
+    /// When the source last delivered fresh data, µs.
     pub fn last_arrival_us(&self) -> Option<u64> {
         self.last_arrival_us
     }
@@ -108,6 +117,7 @@ mod tests {
         let mut src = Fixed(vec![ev(1_000, 0, true), ev(15_000, 4, false), ev(19_999, 4, false), ev(25_000, 0, true)]);
         let mut w = EventWindow::new(spec);
         w.poll(&mut src, 20_000).unwrap();
+        w.date_deliveries(20_000);
         assert_eq!(w.last_arrival_us(), Some(20_000));
         let (counts, stats) = w.stack(20_000);
         assert_eq!(stats.accepted, 3);
@@ -120,5 +130,35 @@ mod tests {
         let (counts, stats) = w.stack(40_000);
         assert_eq!(stats.accepted, 1, "the 25 ms event, and none of the first period's again");
         assert_eq!(counts.iter().map(|&c| u32::from(c)).sum::<u32>(), 1);
+    }
+
+    #[test]
+    fn late_deliveries_do_not_make_the_camera_fresh() {
+        let spec = EventStackSpec { sensor_width: 6, sensor_height: 3, downsample: 3, bins: 2, window_us: 20_000 };
+        let ev = |t_us| Event { x: 0, y: 0, t_us, positive: true };
+        let mut w = EventWindow::new(spec);
+        w.poll(&mut Fixed(vec![ev(15_000)]), 20_000).unwrap();
+        w.date_deliveries(20_000);
+        assert_eq!(w.last_arrival_us(), Some(20_000));
+        assert_eq!(w.stack(20_000).1.accepted, 1);
+        // The first period's events again, one period late: older than a window at 40 ms.
+        w.poll(&mut Fixed(vec![ev(19_000)]), 40_000).unwrap();
+        w.date_deliveries(40_000);
+        assert_eq!(w.last_arrival_us(), Some(20_000), "late data leaves the camera's age growing");
+        let (_, stats) = w.stack(40_000);
+        assert_eq!((stats.accepted, stats.outside_window), (0, 1), "and is not stacked");
+        // Fresh data (within the window before 60 ms), or an empty delivery, refreshes it.
+        w.poll(&mut Fixed(vec![ev(45_000)]), 60_000).unwrap();
+        w.date_deliveries(60_000);
+        assert_eq!(w.last_arrival_us(), Some(60_000));
+        struct Empty;
+        impl EventSource for Empty {
+            fn poll(&mut self, _: u64, _: &mut Vec<Event>) -> Result<bool, CompanionError> {
+                Ok(true)
+            }
+        }
+        w.poll(&mut Empty, 80_000).unwrap();
+        w.date_deliveries(80_000);
+        assert_eq!(w.last_arrival_us(), Some(80_000));
     }
 }
