@@ -140,6 +140,9 @@ pub enum EventSourceKind {
     Aedat4,
     /// Datagrams of 16-byte events on `bind` (`docs/formats.md`).
     Udp,
+    /// A USB event camera (`serial`, or the first found), through `neuromorphic-drivers`; needs a
+    /// binary built with `--features live-camera`.
+    Live,
 }
 
 /// `[events]`: the source and the event stack it fills (the trainer's camera settings).
@@ -155,6 +158,8 @@ pub struct EventsConfig {
     pub repeat: bool,
     /// `udp`: local address to bind, e.g. `0.0.0.0:7000`.
     pub bind: Option<String>,
+    /// `live`: the camera's serial number (default: the first camera found).
+    pub serial: Option<String>,
     /// Sensor width, px.
     pub sensor_width: u16,
     /// Sensor height, px.

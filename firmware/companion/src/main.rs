@@ -64,6 +64,15 @@ fn main() -> Result<()> {
             cfg.events.bind.as_deref().unwrap_or_default(),
             cfg.control.clock == Clock::Lockstep,
         )?),
+        #[cfg(feature = "live-camera")]
+        EventSourceKind::Live => {
+            Box::new(evpilot_companion::events::live::LiveCamera::open(cfg.events.serial.as_deref())?)
+        }
+        #[cfg(not(feature = "live-camera"))]
+        EventSourceKind::Live => anyhow::bail!(
+            "events.source = \"live\" needs a companion built with the live-camera feature \
+             (cargo build --release -p evpilot-companion --features live-camera)"
+        ),
     };
     let udp_state = match cfg.state.source {
         StateSourceKind::Udp => Some(UdpState::bind(cfg.state.bind.as_deref().unwrap_or_default())?),

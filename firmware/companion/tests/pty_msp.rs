@@ -286,6 +286,28 @@ fn a_dry_run_logs_commands_without_a_flight_controller() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A live camera source: without the `live-camera` feature the binary says how to build one that has
+/// it; with it and no camera plugged in, the driver's error says what to check.
+#[test]
+fn a_live_camera_source_fails_clearly_without_its_feature_or_a_camera() {
+    let dir: PathBuf = std::env::temp_dir().join(format!("evpilot-companion-live-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg_text = config(&dir, "/dev/evpilot-no-such-port", free_udp_port())
+        .replace("source = \"aedat4\"", "source = \"live\"\nserial = \"00000000\"");
+    std::fs::write(dir.join("companion.toml"), &cfg_text).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_evpilot-companion"))
+        .args(["--config", dir.join("companion.toml").to_str().unwrap(), "--blob", GOLDEN_BLOB])
+        .args(["--duration-s", "1", "--dry-run"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    let expected =
+        if cfg!(feature = "live-camera") { "is a supported camera plugged in" } else { "--features live-camera" };
+    assert!(stderr.contains(expected), "{stderr}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// SIGINT (or SIGTERM) ends the loop at the next period: the process exits cleanly, prints its
 /// summary, and the flight log holds every period it reports.
 #[test]

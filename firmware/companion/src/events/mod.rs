@@ -3,6 +3,8 @@
 //! event stack of the control period that just ended.
 
 pub mod aedat4;
+#[cfg(feature = "live-camera")]
+pub mod live;
 pub mod udp;
 
 use evpilot_core::event_stack::{Event, EventStack, EventStackSpec, StackStats};
