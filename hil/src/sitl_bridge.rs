@@ -127,15 +127,16 @@ impl SitlBridge {
         self.send(&RcPacket { timestamp_s: t_s, channels_us }.to_bytes(), self.addrs.fc_rc)
     }
 
-    /// Sends the state packet of `state` and returns the motor outputs that answer it.
+    /// Sends the state packet of `state` and returns the motor outputs that answer it, recording the
+    /// round trip in `run`.
     fn exchange(
         &self,
-        state: &QuadState<f64>,
-        accel: Vec3<f64>,
-        origin: Vec3<f64>,
+        (state, accel, origin): (&QuadState<f64>, Vec3<f64>, Vec3<f64>),
         t_s: f64,
         model: &EnvModel,
+        run: &mut SitlRun,
     ) -> Result<ServoPacket, HilError> {
+        let sent = Instant::now();
         // Motor packets that arrived before this state packet answer older ones.
         self.motors.set_nonblocking(true).map_err(|e| HilError::Process(format!("SITL bridge: {e}")))?;
         let mut buf = [0u8; 64];
@@ -147,6 +148,8 @@ impl SitlBridge {
             match self.motors.recv_from(&mut buf) {
                 Ok((SERVO_PACKET_LEN, _)) => {
                     if let Some(servo) = ServoPacket::from_bytes(&buf[..SERVO_PACKET_LEN]) {
+                        run.round_trip_s.push(sent.elapsed().as_secs_f64());
+                        run.state_packets += 1;
                         return Ok(servo);
                     }
                 }
@@ -223,7 +226,7 @@ impl SitlBridge {
             if i % model.quad.n_substeps as u64 == 0 {
                 self.send_rc(&arming_channels(&mapper, i >= hold_substeps / 2), t_s)?;
             }
-            self.timed_exchange(&held, Vec3::default(), origin, t_s, &model, &mut run)?;
+            self.exchange((&held, Vec3::default(), origin), t_s, &model, &mut run)?;
         }
         let mut last_vel = held.vel_world_mps;
         let mut t_s = hold_substeps as f64 * h_s;
@@ -237,7 +240,7 @@ impl SitlBridge {
             let step = env.step_rotors(action, |state| {
                 let accel = (state.vel_world_mps - last_vel).scale(1.0 / h_s);
                 last_vel = state.vel_world_mps;
-                let servo = self.timed_exchange(state, accel, origin, t_s, &model, &mut run)?;
+                let servo = self.exchange((state, accel, origin), t_s, &model, &mut run)?;
                 t_s += h_s;
                 substeps.push(*state);
                 Ok::<_, HilError>(self.order.rotor_setpoints(&servo, model.quad.omega_range_rad_s()))
@@ -253,22 +256,6 @@ impl SitlBridge {
         }
         run.stats = env.state().stats;
         Ok(run)
-    }
-
-    fn timed_exchange(
-        &self,
-        state: &QuadState<f64>,
-        accel: Vec3<f64>,
-        origin: Vec3<f64>,
-        t_s: f64,
-        model: &EnvModel,
-        run: &mut SitlRun,
-    ) -> Result<ServoPacket, HilError> {
-        let t = Instant::now();
-        let servo = self.exchange(state, accel, origin, t_s, model)?;
-        run.round_trip_s.push(t.elapsed().as_secs_f64());
-        run.state_packets += 1;
-        Ok(servo)
     }
 }
 

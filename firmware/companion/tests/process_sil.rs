@@ -117,6 +117,17 @@ fn a_cut_link_engages_the_flight_controllers_failsafe_in_time() {
     assert_eq!(p.run.stats.done, Some(DoneReason::Ground), "{:?}", p.run.stats);
 }
 
+/// The policy flew every period, and the FC never left RC mode.
+fn assert_no_failsafe(p: &ProcessRun, records: &[LogRecord]) {
+    let failsafe: Vec<_> = records
+        .iter()
+        .filter(|r| r.setpoint != SetpointKind::Policy)
+        .map(|r| (r.step, r.fault, r.events_age_ms))
+        .collect();
+    assert!(failsafe.is_empty(), "no failsafe: {failsafe:?}");
+    assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc));
+}
+
 /// One event datagram in ten lost: isolated empty windows never trip the failsafe.
 #[test]
 fn dropped_event_datagrams_are_harmless() {
@@ -128,13 +139,7 @@ fn dropped_event_datagrams_are_harmless() {
         FcProtocol::Msp,
     );
     assert!(records.iter().any(|r| r.events == 0 && r.step > 1), "some windows lost their events");
-    let failsafe: Vec<_> = records
-        .iter()
-        .filter(|r| r.setpoint != SetpointKind::Policy)
-        .map(|r| (r.step, r.fault, r.events_age_ms))
-        .collect();
-    assert!(failsafe.is_empty(), "no failsafe: {failsafe:?}");
-    assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc));
+    assert_no_failsafe(&p, &records);
 }
 
 /// Latency jitter: one period in ten has its datagrams arrive a period late. The late events are
@@ -150,13 +155,7 @@ fn event_datagrams_a_period_late_now_and_then_are_harmless() {
         FcProtocol::Msp,
     );
     assert!(records.iter().any(|r| r.events_rejected > 0), "some windows received late events");
-    let failsafe: Vec<_> = records
-        .iter()
-        .filter(|r| r.setpoint != SetpointKind::Policy)
-        .map(|r| (r.step, r.fault, r.events_age_ms))
-        .collect();
-    assert!(failsafe.is_empty(), "no failsafe: {failsafe:?}");
-    assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc));
+    assert_no_failsafe(&p, &records);
 }
 
 /// Over MAVLink the flight controller streams the state: the companion flies on it (its log holds
