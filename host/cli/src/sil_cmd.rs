@@ -331,8 +331,10 @@ pub struct SitlSummary {
     pub blob: String,
     /// The flight controller: `betaflight-sitl at ADDR` or `sitl-sim`.
     pub fc: String,
-    /// The blob through the SITL protocol.
+    /// The blob through the SITL protocol (`fixed/`).
     pub fixed: EvalReport,
+    /// The float student it was exported from through the same loop (`float/`).
+    pub float: EvalReport,
     /// The blob's policy step in the loop.
     pub latency: StepLatency,
     /// State packet → motor packet, over all flights.
@@ -349,9 +351,10 @@ pub enum SitlFcSource {
     Simulated,
 }
 
-/// Flies the blob at `blob_path` (its float student at `checkpoint` gives the observation layout)
-/// through the Betaflight SITL protocol on the 20 test forests, one at a time: the blob in-process,
-/// its commands as RC packets, the FC's motor packets driving the rotors; reports and plots into `out`.
+/// Flies the blob at `blob_path` and the float student at `checkpoint` it came from through the
+/// Betaflight SITL protocol on the 20 test forests, one flight at a time: the policy in-process, its
+/// commands as RC packets, the FC's motor packets driving the rotors; reports and plots into
+/// `out/fixed/` and `out/float/`.
 pub fn sil_sitl(
     cfg: &PipelineConfig,
     (blob_path, checkpoint): (&Path, &Path),
@@ -375,10 +378,8 @@ pub fn sil_sitl(
         SitlFcSource::Simulated => None,
     };
     let measured = Mutex::new((Vec::new(), Vec::new(), 0u64));
-    let fly = |case: &eval::EvalCase, scenario| {
-        let mut arena = vec![0i8; blob.arena_len];
-        let mut pilot =
-            BlobPilot::new(blob.clone(), &mut arena, model.quad.scaling, vector_obs.clone()).map_err(learn_error)?;
+    // One flight through the SITL: Betaflight's bridge, or a fresh simulated FC per flight.
+    let fly_one = |case: &eval::EvalCase, scenario, pilot: &mut dyn EventPolicy, record: bool| {
         let simulated = match &betaflight {
             Some(_) => None,
             None => Some(LoopbackSitl::start(&model, bridge_cfg).map_err(learn_error)?),
@@ -387,32 +388,50 @@ pub fn sil_sitl(
             .as_ref()
             .or(simulated.as_ref().map(LoopbackSitl::bridge))
             .ok_or_else(|| LearnError::Data { path: out.into(), why: "no SITL bridge".into() })?;
-        let (run, steps_s) = bridge.fly_events(&model, scenario, case.seed, &mut pilot).map_err(learn_error)?;
-        let mut m = measured.lock().map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?;
-        m.0.extend(steps_s);
-        m.1.extend(&run.round_trip_s);
-        m.2 += run.state_packets;
+        let (run, steps_s) = bridge.fly_events(&model, scenario, case.seed, pilot).map_err(learn_error)?;
+        if record {
+            let mut m = measured.lock().map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?;
+            m.0.extend(steps_s);
+            m.1.extend(&run.round_trip_s);
+            m.2 += run.state_packets;
+        }
         Ok((run.samples, run.stats))
     };
-    let (label, fc) = match source {
-        SitlFcSource::Betaflight(a) => {
-            ("Approx IL student, int8 blob via Betaflight SITL", format!("betaflight-sitl at {}", a.fc_state))
-        }
-        SitlFcSource::Simulated => {
-            ("Approx IL student, int8 blob via the SITL protocol + simulated FC", "sitl-sim".to_owned())
-        }
+    let fly_fixed = |case: &eval::EvalCase, scenario| {
+        let mut arena = vec![0i8; blob.arena_len];
+        let mut pilot =
+            BlobPilot::new(blob.clone(), &mut arena, model.quad.scaling, vector_obs.clone()).map_err(learn_error)?;
+        fly_one(case, scenario, &mut pilot, true)
     };
-    let bar = progress_bar(cases.len(), "sil: blob via the SITL protocol {bar:30} {pos}/{len} forests [{elapsed}]");
+    let fly_float = |case: &eval::EvalCase, scenario| {
+        let mut pilot = FloatPilot { pilot: EventPilot::load(checkpoint)?, prev_action: None, obs: Vec::new() };
+        fly_one(case, scenario, &mut pilot, false)
+    };
+    let (via, fc) = match source {
+        SitlFcSource::Betaflight(a) => ("via Betaflight SITL", format!("betaflight-sitl at {}", a.fc_state)),
+        SitlFcSource::Simulated => ("via the SITL protocol + simulated FC", "sitl-sim".to_owned()),
+    };
     // One flight at a time: one flight controller.
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-    let fixed = pool.install(|| eval::evaluate_with(&model, label, &cases, &fly, Some(out), &|| bar.inc(1)))?;
-    bar.finish_and_clear();
-    fixed.write(out)?;
+    let mut reports = Vec::new();
+    for (what, dir, fly) in [("int8 blob", "fixed", &fly_fixed as &eval::FlyFn<'_>), ("float", "float", &fly_float)] {
+        let label = format!("Approx IL student, {what} {via}");
+        let bar =
+            progress_bar(cases.len(), &format!("sil: {what} {via} {{bar:30}} {{pos}}/{{len}} forests [{{elapsed}}]"));
+        let report =
+            pool.install(|| eval::evaluate_with(&model, &label, &cases, fly, Some(&out.join(dir)), &|| bar.inc(1)))?;
+        bar.finish_and_clear();
+        report.write(&out.join(dir))?;
+        reports.push(report);
+    }
     let (steps, round_trips, state_packets) = measured.into_inner().unwrap_or_default();
+    let float = reports.pop().context("float report")?;
+    let fixed = reports.pop().context("blob report")?;
     Ok(SitlSummary {
         blob: blob_path.display().to_string(),
         fc,
         fixed,
+        float,
         latency: StepLatency::of(steps),
         round_trip: StepLatency::of(round_trips),
         state_packets,
@@ -458,12 +477,14 @@ pub fn run(args: &SilArgs) -> Result<()> {
         let out = out.join(&args.fc);
         let s = sil_sitl(&cfg, (&blob, &checkpoint), &source, bridge_cfg, &out)?;
         write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
-        print!("{}:\n{}", s.fixed.policy, crate::teacher_cmd::summary_lines(&s.fixed));
+        for r in [&s.fixed, &s.float] {
+            print!("{}:\n{}", r.policy, crate::teacher_cmd::summary_lines(r));
+        }
         println!(
             "state packet → motor packet: median {:.3} ms, p99 {:.3} ms over {} packets; blob policy step median {:.3} ms",
             s.round_trip.median_ms, s.round_trip.p99_ms, s.state_packets, s.latency.median_ms
         );
-        println!("plots and trajectories: {}/", out.display());
+        println!("plots and trajectories: {}/fixed/, {}/float/", out.display(), out.display());
         return Ok(());
     }
     if args.process {

@@ -285,7 +285,9 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
         serde_json::from_str(&std::fs::read_to_string(d.join("runs/tiny/sil-cli/sitl-sim/summary.json")).unwrap())
             .unwrap();
     assert!(summary["state_packets"].as_u64().unwrap() > 20 * 50, "{summary}");
-    assert!(d.join("runs/tiny/sil-cli/sitl-sim/run19.svg").exists());
+    assert!(out.contains("float via the SITL protocol + simulated FC"), "{out}");
+    assert!(d.join("runs/tiny/sil-cli/sitl-sim/fixed/run19.svg").exists());
+    assert!(d.join("runs/tiny/sil-cli/sitl-sim/float/eval.json").exists());
     // No SITL listening: a clear error, not a hang.
     let none = evpilot(
         &[
