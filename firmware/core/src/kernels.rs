@@ -92,12 +92,38 @@ impl Conv2d {
         check(product(&[oc, kh, kw, ic / g]) == Some(weights.len()), "weights")?;
         check(bias.len() == oc && requant.len() == oc, "bias or requant")?;
         check(oc <= MAX_OUT_CHANNELS, "output channels")?;
+        if g == ic && g == oc {
+            check(kh * kw <= MAX_DEPTHWISE_TAPS, "depthwise kernel size")?;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu::has_avx2() {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { self.compute_avx2(input, weights, bias, requant, out) };
+            return Ok(());
+        }
+        self.compute(input, weights, bias, requant, out);
+        Ok(())
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        self.compute(input, weights, bias, requant, out);
+    }
+
+    /// The convolution on checked buffers (the same integers whatever the instruction set).
+    #[inline(always)]
+    fn compute(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        let [ih, iw, ic] = self.in_hwc;
+        let [oh, ow, oc] = self.out_hwc;
+        let [kh, kw] = self.kernel_hw;
+        let [sh, sw] = self.stride_hw;
+        let g = self.groups;
         let (icg, ocg) = (ic / g, oc / g);
         let row_len = kh * kw * icg;
         if g == ic && g == oc {
-            check(kh * kw <= MAX_DEPTHWISE_TAPS, "depthwise kernel size")?;
             self.run_depthwise(input, weights, bias, requant, out);
-            return Ok(());
+            return;
         }
         // acc = bias + Σ (x − zp)·w = bias − zp·Σw + Σ x·w (exact in wrapping i32): with the zero
         // point folded into the bias, the inner loops are plain int8 dot products. Padding taps are
@@ -154,11 +180,11 @@ impl Conv2d {
                 }
             }
         }
-        Ok(())
     }
 
     /// Depthwise (`groups == in_c == out_c`): channels in blocks of [`DEPTHWISE_BLOCK`], the block's
     /// weights transposed to `[tap][channel]` on the stack so every tap is one vectorisable pass.
+    #[inline(always)]
     fn run_depthwise(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
         let [ih, iw, c] = self.in_hwc;
         let [oh, ow, _] = self.out_hwc;
@@ -263,6 +289,26 @@ impl Pointwise {
         check(product(&[self.pixels, oc]) == Some(out.len()), "output")?;
         check(product(&[ic, oc]) == Some(weights.len()), "weights")?;
         check(bias.len() == oc && requant.len() == oc && oc <= MAX_OUT_CHANNELS, "bias or requant")?;
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu::has_avx2() {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { self.compute_avx2(input, weights, bias, requant, out) };
+            return Ok(());
+        }
+        self.compute(input, weights, bias, requant, out);
+        Ok(())
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        self.compute(input, weights, bias, requant, out);
+    }
+
+    /// The convolution on checked buffers (the same integers whatever the instruction set).
+    #[inline(always)]
+    fn compute(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        let (ic, oc) = (self.in_c, self.out_c);
         // The zero point folded into the bias: bias − zp·Σ_i w[i][o].
         let mut folded = [0i32; MAX_OUT_CHANNELS];
         let folded = &mut folded[..oc];
@@ -286,7 +332,6 @@ impl Pointwise {
                 *d = to_i8(rq, a, self.output_zp, self.act_min, self.act_max);
             }
         }
-        Ok(())
     }
 }
 

@@ -12,6 +12,7 @@
 
 pub mod action;
 pub mod blob;
+mod cpu;
 pub mod event_stack;
 pub mod failsafe;
 pub mod flight_log;
