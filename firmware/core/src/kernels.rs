@@ -133,6 +133,10 @@ impl Conv2d {
         for (o, f) in folded.iter_mut().enumerate().take(oc) {
             *f = bias[o].wrapping_sub(zp.wrapping_mul(sum_i8(&weights[o * row_len..][..row_len])));
         }
+        if g == 1 && row_len <= MAX_PATCH {
+            self.run_by_patches(input, weights, &folded[..oc], requant, out);
+            return;
+        }
         let [pt, pl] = self.pad_tl;
         for oy in 0..oh {
             let y0 = oy * sh;
@@ -176,6 +180,45 @@ impl Conv2d {
                         let all_w = sum_i8(wrow);
                         acc = acc.wrapping_add(zp.wrapping_mul(all_w.wrapping_sub(valid_w)));
                     }
+                    *d = to_i8(requant[o], acc, self.output_zp, self.act_min, self.act_max);
+                }
+            }
+        }
+    }
+
+    /// One group: each output pixel's input patch gathered into one contiguous run on the stack, the
+    /// padding taps filled with the input zero point (real 0, so `folded`, the bias less zp·Σw over
+    /// every tap, stays exact), then one dot product of the whole patch per output channel.
+    #[inline(always)]
+    fn run_by_patches(&self, input: &[i8], weights: &[i8], folded: &[i32], requant: &[Requant], out: &mut [i8]) {
+        let [ih, iw, ic] = self.in_hwc;
+        let [oh, ow, oc] = self.out_hwc;
+        let [kh, kw] = self.kernel_hw;
+        let [sh, sw] = self.stride_hw;
+        let [pt, pl] = self.pad_tl;
+        let row_len = kh * kw * ic;
+        let mut patch = [0i8; MAX_PATCH];
+        let patch = &mut patch[..row_len];
+        // `zp` is an int8 zero point (checked by `run`).
+        let zp = self.input_zp as i8;
+        for oy in 0..oh {
+            let y0 = oy * sh;
+            let (ky_lo, ky_hi) = (pt.saturating_sub(y0), kh.min((ih + pt).saturating_sub(y0)));
+            for ox in 0..ow {
+                let x0 = ox * sw;
+                let (kx_lo, kx_hi) = (pl.saturating_sub(x0), kw.min((iw + pl).saturating_sub(x0)));
+                if !(ky_lo == 0 && ky_hi == kh && kx_lo == 0 && kx_hi == kw) {
+                    patch.fill(zp);
+                }
+                // A window wholly in the padding (possible with pads wider than the kernel) has no run.
+                let n = kx_hi.saturating_sub(kx_lo) * ic;
+                for ky in (ky_lo..ky_hi).filter(|_| n > 0) {
+                    let src = &input[((y0 + ky - pt) * iw + x0 + kx_lo - pl) * ic..][..n];
+                    patch[(ky * kw + kx_lo) * ic..][..n].copy_from_slice(src);
+                }
+                let dst = &mut out[(oy * ow + ox) * oc..][..oc];
+                for (o, (d, &f)) in dst.iter_mut().zip(folded).enumerate() {
+                    let acc = f.wrapping_add(dot_i8(patch, &weights[o * row_len..][..row_len]));
                     *d = to_i8(requant[o], acc, self.output_zp, self.act_min, self.act_max);
                 }
             }
@@ -235,6 +278,9 @@ impl Conv2d {
 
 /// Most output channels a convolution may have (its folded biases are staged on the stack).
 pub const MAX_OUT_CHANNELS: usize = 2048;
+/// Longest input patch (`kh · kw · in_c`) the one-group kernel gathers on the stack; longer ones take
+/// the row-by-row path.
+const MAX_PATCH: usize = 4096;
 /// Channels per block of the depthwise kernel.
 const DEPTHWISE_BLOCK: usize = 64;
 /// Most taps (`kh · kw`) of a depthwise kernel.
