@@ -701,7 +701,7 @@ mod tests {
     #[test]
     fn pointwise_with_transposed_weights_equals_the_conv() {
         let mut rng = Rng(7);
-        for (hwc, oc) in [([3, 5, 8], 48), ([2, 2, 130], 7), ([4, 1, 1], 3)] {
+        for (hwc, oc) in [([3, 5, 8], 48), ([3, 2, 5], 37), ([2, 2, 130], 7), ([4, 1, 1], 3)] {
             let p = Conv2d { input_zp: -17, output_zp: 4, act_min: -90, ..conv(hwc, oc, 1, 1, 0, 1) };
             let ic = hwc[2];
             let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
