@@ -468,13 +468,21 @@ pub fn fly_process(
                 FcProtocol::Mavlink => {}
             }
         }
+        // Delayed datagrams of earlier periods due at this tick leave first (none without the fault).
+        if late.iter().any(|(at, _)| *at <= t_us) {
+            let (due, waiting): (Vec<_>, Vec<_>) = late.drain(..).partition(|(at, _)| *at <= t_us);
+            late = waiting;
+            for (_, datagram) in due {
+                tx.send_to(&datagram, &events_to).map_err(io("sending events"))?;
+            }
+        }
         if !after(faults.freeze_camera_at_ms, flown) {
             // This period's datagrams leave now or, delayed, `periods` ticks later.
             let release_us = match faults.delay_events {
                 Some(d) if released && flown >= d.from_ms && rng.random_bool(d.prob.clamp(0.0, 1.0)) => {
-                    t_us + u64::from(d.periods.max(1)) * period_us
+                    Some(t_us + u64::from(d.periods.max(1)) * period_us)
                 }
-                _ => t_us,
+                _ => None,
             };
             // The camera's datagrams (an empty one when nothing moved), each maybe lost.
             for chunk in events.chunks(RECORDS_PER_DATAGRAM).chain(events.is_empty().then_some(&[][..])) {
@@ -483,13 +491,13 @@ pub fn fly_process(
                 if released && faults.drop_events_prob > 0.0 && rng.random_bool(faults.drop_events_prob) {
                     continue;
                 }
-                late.push((release_us, bytes.clone()));
+                match release_us {
+                    Some(at) => late.push((at, bytes.clone())),
+                    None => {
+                        tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
+                    }
+                }
             }
-        }
-        let (due, waiting): (Vec<_>, Vec<_>) = late.drain(..).partition(|(at, _)| *at <= t_us);
-        late = waiting;
-        for (_, datagram) in due {
-            tx.send_to(&datagram, &events_to).map_err(io("sending events"))?;
         }
         tx.send_to(&encode_event_record(&EventRecord::Tick(t_us)), &events_to).map_err(io("sending the tick"))?;
         // The companion's answer to this tick.
