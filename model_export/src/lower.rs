@@ -81,18 +81,34 @@ pub fn lower(graph: &Graph, ranges: &Ranges, model_hash: u64) -> Result<Vec<u8>,
                 let table = quantize::requant_table(q[*x].scale, &ws, q[id].scale)
                     .map_err(|why| LowerError::Requant { node: id, why })?;
                 let ic = node_channels(graph, *x) / groups;
-                // Plain pointwise convolutions go `[in][out]` (layout 1): the core's fast pointwise kernel.
+                // Input-major weights for the core's register-blocked kernels: plain pointwise
+                // convolutions `[in][out]` (layout 1), other one-group ones `[kh][kw][in][out]`
+                // (layout 2, when the core gathers their patches); grouped ones `[out][kh][kw][in]`.
                 let pointwise = *kernel == [1, 1] && *stride == [1, 1] && *pad == [0, 0] && *groups == 1;
-                let (dims, wq) = if pointwise {
-                    ([ic, 1, 1, oc], (0..ic * oc).map(|k| wq[(k % oc) * ic + k / oc]).collect())
+                let patch = kernel[0] * kernel[1] * ic;
+                let layout = if pointwise {
+                    1
+                } else if *groups == 1 && patch <= evpilot_core::kernels::MAX_PATCH {
+                    2
                 } else {
-                    ([oc, kernel[0], kernel[1], ic], wq)
+                    0
+                };
+                let (dims, wq) = match layout {
+                    0 => ([oc, kernel[0], kernel[1], ic], wq),
+                    _ => {
+                        let transposed = (0..patch * oc).map(|k| wq[(k % oc) * patch + k / oc]).collect();
+                        if layout == 1 {
+                            ([ic, 1, 1, oc], transposed)
+                        } else {
+                            ([kernel[0], kernel[1], ic, oc], transposed)
+                        }
+                    }
                 };
                 let dims: Vec<u16> = dims.iter().map(|&d| u16_of(id, d)).collect::<Result<_, _>>()?;
                 let tw = b.weights(&dims, &wq);
                 let tb = b.bias(&quantize::quantize_bias(bias, q[*x].scale, &ws));
                 let tq = b.requant(&table);
-                let p = [kernel[0], kernel[1], stride[0], stride[1], pad[0], pad[1], *groups, usize::from(pointwise)];
+                let p = [kernel[0], kernel[1], stride[0], stride[1], pad[0], pad[1], *groups, layout];
                 let params = p.map(|v| u16::try_from(v).unwrap_or(u16::MAX));
                 b.op(OpCode::Conv2d, clamp(*relu, q[id]), &[tensor[*x], tw, tb, tq], t, params);
             }

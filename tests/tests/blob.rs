@@ -120,6 +120,13 @@ fn every_single_byte_error_and_truncation_is_rejected() {
     let crc = evpilot_core::blob::crc32(&bad[16..]);
     bad[12..16].copy_from_slice(&crc.to_le_bytes());
     assert_eq!(Blob::parse(&bad).unwrap_err(), BlobError::Version(1), "version 1 blobs have no norms or state");
+    // Version 2 (before conv weight layout 2) still reads; a version from the future does not.
+    for (version, ok) in [(2u8, true), (4, false)] {
+        bad[8] = version;
+        let crc = evpilot_core::blob::crc32(&bad[16..]);
+        bad[12..16].copy_from_slice(&crc.to_le_bytes());
+        assert_eq!(Blob::parse(&bad).is_ok(), ok, "version {version}");
+    }
 }
 
 proptest! {

@@ -18,8 +18,10 @@ use crate::quant::Requant;
 
 /// File magic.
 pub const MAGIC: [u8; 8] = *b"EVPBLOB\0";
-/// Format version this parser reads.
-pub const VERSION: u32 = 2;
+/// Format version the exporter writes (3: adds conv weight layout 2).
+pub const VERSION: u32 = 3;
+/// Oldest format version this parser reads (version 2 blobs are version 3 without layout 2).
+pub const MIN_VERSION: u32 = 2;
 /// Header length, bytes (the fixed header, the input-id table and the input-normalisation table).
 pub const HEADER_LEN: usize = 96;
 /// Most network inputs (e.g. the event stack and the vector of command, previous action and state).
@@ -186,7 +188,8 @@ impl InputNorm<'_> {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OpCode {
     /// `inputs = [x, weights, bias, requant]`, params `[kh, kw, sh, sw, pad_top, pad_left, groups,
-    /// layout]`; weight layout 0 `[out][kh][kw][in / groups]`, 1 `[in][out]` (plain pointwise only).
+    /// layout]`; weight layout 0 `[out][kh][kw][in / groups]`, 1 `[in][out]` (plain pointwise only),
+    /// 2 `[kh][kw][in][out]` (one group, patches of at most [`kernels::MAX_PATCH`] values).
     Conv2d,
     /// `inputs = [x, weights, bias, requant]`.
     FullyConnected,
@@ -281,7 +284,7 @@ impl<'a> Blob<'a> {
         }
         let field = |at| u32_at(h, at).ok_or(BlobError::Length);
         let version = field(8)?;
-        if version != VERSION {
+        if !(MIN_VERSION..=VERSION).contains(&version) {
             return Err(BlobError::Version(version));
         }
         let total = field(16)? as usize;
@@ -462,7 +465,8 @@ impl<'a> Blob<'a> {
                     OpCode::Conv2d => self.conv(&op, &x, &out).is_some_and(|c| {
                         let [kh, kw] = c.kernel_hw;
                         let weights = [kh, kw, c.in_hwc[2] / c.groups].iter().try_fold(oc, |a, &d| a.checked_mul(d));
-                        // Layout 1 (`[in][out]`) is for plain pointwise convolutions only.
+                        // Layout 1 (`[in][out]`) is for plain pointwise convolutions only, layout 2
+                        // (`[kh][kw][in][out]`) for one group and patches the kernel gathers.
                         let layout_ok = match op.params[7] {
                             0 => true,
                             1 => {
@@ -472,6 +476,7 @@ impl<'a> Blob<'a> {
                                     && c.groups == 1
                                     && c.in_hwc[..2] == c.out_hwc[..2]
                             }
+                            2 => c.groups == 1 && c.patch_len() <= kernels::MAX_PATCH,
                             _ => false,
                         };
                         weights == Some(w.elems()) && layout_ok
@@ -650,6 +655,8 @@ impl<'a> Blob<'a> {
                         act_max: op.act_max,
                     };
                     pw.run(input, weights, &bias[..n], &rq[..nq], out).ok()
+                } else if op.code == OpCode::Conv2d && op.params[7] == 2 {
+                    self.conv(&op, &x, &out_t)?.run_in_major(input, weights, &bias[..n], &rq[..nq], out).ok()
                 } else if op.code == OpCode::Conv2d {
                     self.conv(&op, &x, &out_t)?.run(input, weights, &bias[..n], &rq[..nq], out).ok()
                 } else {

@@ -10,6 +10,15 @@
 
 use crate::quant::{Requant, to_i8};
 
+#[cfg(target_arch = "x86_64")]
+use core::mem::MaybeUninit;
+
+#[cfg(target_arch = "x86_64")]
+mod gemm_avx2;
+mod in_major;
+#[cfg(target_arch = "x86_64")]
+mod requant_avx2;
+
 /// A buffer whose length does not match the kernel's shapes, or an impossible shape.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct KernelError {
@@ -77,6 +86,57 @@ impl Conv2d {
         requant: &[Requant],
         out: &mut [i8],
     ) -> Result<(), KernelError> {
+        self.check_buffers(input, weights, bias, requant, out)?;
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu::has_avx2() {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { self.compute_avx2(input, weights, bias, requant, out) };
+            return Ok(());
+        }
+        self.compute(input, weights, bias, requant, out);
+        Ok(())
+    }
+
+    /// Runs a one-group convolution whose weights are stored `[kh][kw][in][out]` (the blob's layout 2,
+    /// for patches of at most [`MAX_PATCH`] values): each output pixel's patch is gathered and then,
+    /// as in [`Pointwise`], every patch value updates all output channels in one pass. The same
+    /// integers as [`Conv2d::run`] with the weights `[out][kh][kw][in]`.
+    pub fn run_in_major(
+        &self,
+        input: &[i8],
+        weights: &[i8],
+        bias: &[i32],
+        requant: &[Requant],
+        out: &mut [i8],
+    ) -> Result<(), KernelError> {
+        check(self.groups == 1, "groups")?;
+        self.check_buffers(input, weights, bias, requant, out)?;
+        check(self.patch_len() <= MAX_PATCH, "patch length")?;
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu::has_avx2() {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { self.in_major_avx2(input, weights, bias, requant, out) };
+            return Ok(());
+        }
+        self.in_major(input, weights, bias, requant, out);
+        Ok(())
+    }
+
+    /// Values in one output pixel's input window, `kh · kw · in_c / groups`.
+    pub fn patch_len(&self) -> usize {
+        let [kh, kw] = self.kernel_hw;
+        kh.saturating_mul(kw).saturating_mul(self.in_hwc[2] / self.groups.max(1))
+    }
+
+    /// Every shape and buffer length `run` and `run_in_major` rely on.
+    fn check_buffers(
+        &self,
+        input: &[i8],
+        weights: &[i8],
+        bias: &[i32],
+        requant: &[Requant],
+        out: &[i8],
+    ) -> Result<(), KernelError> {
         let [ih, iw, ic] = self.in_hwc;
         let [oh, ow, oc] = self.out_hwc;
         let [kh, kw] = self.kernel_hw;
@@ -95,13 +155,6 @@ impl Conv2d {
         if g == ic && g == oc {
             check(kh * kw <= MAX_DEPTHWISE_TAPS, "depthwise kernel size")?;
         }
-        #[cfg(target_arch = "x86_64")]
-        if crate::cpu::has_avx2() {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            unsafe { self.compute_avx2(input, weights, bias, requant, out) };
-            return Ok(());
-        }
-        self.compute(input, weights, bias, requant, out);
         Ok(())
     }
 
@@ -109,6 +162,79 @@ impl Conv2d {
     #[target_feature(enable = "avx2")]
     fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
         self.compute(input, weights, bias, requant, out);
+    }
+
+    /// [`Conv2d::run_in_major`] on checked buffers, portable: a patch at a time.
+    fn in_major(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        let oc = self.out_hwc[2];
+        let k = self.patch_len();
+        let mut folded = [0i32; MAX_OUT_CHANNELS];
+        let folded = &mut folded[..oc];
+        in_major::fold_zero_point(bias, weights, self.input_zp, folded);
+        let mut acc = [0i32; MAX_OUT_CHANNELS];
+        let acc = &mut acc[..oc];
+        let mut patch = [0i8; MAX_PATCH];
+        let patch = &mut patch[..k];
+        for (pixel, dst) in out.chunks_exact_mut(oc).enumerate() {
+            self.gather_patch(input, pixel, patch);
+            in_major::accumulate(patch, weights, folded, acc);
+            for ((d, &a), &rq) in dst.iter_mut().zip(acc.iter()).zip(requant) {
+                *d = to_i8(rq, a, self.output_zp, self.act_min, self.act_max);
+            }
+        }
+    }
+
+    /// [`Conv2d::run_in_major`] on checked buffers with the register-blocked AVX2 kernel, on the
+    /// patches of [`gemm_avx2::PIXELS`] output pixels at a time.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn in_major_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        use gemm_avx2::PIXELS;
+        let k = self.patch_len();
+        let oc = self.out_hwc[2];
+        let mut staged = [MaybeUninit::uninit(); MAX_OUT_CHANNELS / requant_avx2::LANES];
+        let q = gemm_avx2::Output::new(requant, &mut staged, self.output_zp, self.act_min, self.act_max);
+        let mut patches = [0i8; PIXELS * MAX_PATCH];
+        let mut pixel = 0;
+        for dst in out.chunks_mut(PIXELS * oc) {
+            let rows = dst.len() / oc;
+            let patches = &mut patches[..rows * k];
+            for patch in patches.chunks_exact_mut(k) {
+                self.gather_patch(input, pixel, patch);
+                pixel += 1;
+            }
+            if rows == PIXELS {
+                gemm_avx2::pointwise_pixels::<PIXELS>(patches, self.input_zp, weights, bias, q, dst);
+            } else {
+                for (x, d) in patches.chunks_exact(k).zip(dst.chunks_exact_mut(oc)) {
+                    gemm_avx2::pointwise_pixels::<1>(x, self.input_zp, weights, bias, q, d);
+                }
+            }
+        }
+    }
+
+    /// Writes output pixel `pixel`'s input window into `patch` (`patch_len()` values, `[kh][kw][in]`),
+    /// the padding taps as the input zero point (real 0). One group.
+    #[inline(always)]
+    fn gather_patch(&self, input: &[i8], pixel: usize, patch: &mut [i8]) {
+        let [ih, iw, ic] = self.in_hwc;
+        let ow = self.out_hwc[1];
+        let [kh, kw] = self.kernel_hw;
+        let [sh, sw] = self.stride_hw;
+        let [pt, pl] = self.pad_tl;
+        let (y0, x0) = (pixel / ow.max(1) * sh, pixel % ow.max(1) * sw);
+        let (ky_lo, ky_hi) = (pt.saturating_sub(y0), kh.min((ih + pt).saturating_sub(y0)));
+        let (kx_lo, kx_hi) = (pl.saturating_sub(x0), kw.min((iw + pl).saturating_sub(x0)));
+        if !(ky_lo == 0 && ky_hi == kh && kx_lo == 0 && kx_hi == kw) {
+            // `input_zp` is an int8 zero point (checked by `check_buffers`).
+            patch.fill(self.input_zp as i8);
+        }
+        // A window wholly in the padding (possible with pads wider than the kernel) has no run.
+        let n = kx_hi.saturating_sub(kx_lo) * ic;
+        for ky in (ky_lo..ky_hi).filter(|_| n > 0) {
+            let src = &input[((y0 + ky - pt) * iw + x0 + kx_lo - pl) * ic..][..n];
+            patch[(ky * kw + kx_lo) * ic..][..n].copy_from_slice(src);
+        }
     }
 
     /// The convolution on checked buffers (the same integers whatever the instruction set).
@@ -191,36 +317,15 @@ impl Conv2d {
     /// every tap, stays exact), then one dot product of the whole patch per output channel.
     #[inline(always)]
     fn run_by_patches(&self, input: &[i8], weights: &[i8], folded: &[i32], requant: &[Requant], out: &mut [i8]) {
-        let [ih, iw, ic] = self.in_hwc;
-        let [oh, ow, oc] = self.out_hwc;
-        let [kh, kw] = self.kernel_hw;
-        let [sh, sw] = self.stride_hw;
-        let [pt, pl] = self.pad_tl;
-        let row_len = kh * kw * ic;
+        let oc = self.out_hwc[2];
+        let row_len = self.patch_len();
         let mut patch = [0i8; MAX_PATCH];
         let patch = &mut patch[..row_len];
-        // `zp` is an int8 zero point (checked by `run`).
-        let zp = self.input_zp as i8;
-        for oy in 0..oh {
-            let y0 = oy * sh;
-            let (ky_lo, ky_hi) = (pt.saturating_sub(y0), kh.min((ih + pt).saturating_sub(y0)));
-            for ox in 0..ow {
-                let x0 = ox * sw;
-                let (kx_lo, kx_hi) = (pl.saturating_sub(x0), kw.min((iw + pl).saturating_sub(x0)));
-                if !(ky_lo == 0 && ky_hi == kh && kx_lo == 0 && kx_hi == kw) {
-                    patch.fill(zp);
-                }
-                // A window wholly in the padding (possible with pads wider than the kernel) has no run.
-                let n = kx_hi.saturating_sub(kx_lo) * ic;
-                for ky in (ky_lo..ky_hi).filter(|_| n > 0) {
-                    let src = &input[((y0 + ky - pt) * iw + x0 + kx_lo - pl) * ic..][..n];
-                    patch[(ky * kw + kx_lo) * ic..][..n].copy_from_slice(src);
-                }
-                let dst = &mut out[(oy * ow + ox) * oc..][..oc];
-                for (o, (d, &f)) in dst.iter_mut().zip(folded).enumerate() {
-                    let acc = f.wrapping_add(dot_i8(patch, &weights[o * row_len..][..row_len]));
-                    *d = to_i8(requant[o], acc, self.output_zp, self.act_min, self.act_max);
-                }
+        for (pixel, dst) in out.chunks_exact_mut(oc).enumerate() {
+            self.gather_patch(input, pixel, patch);
+            for (o, (d, &f)) in dst.iter_mut().zip(folded).enumerate() {
+                let acc = f.wrapping_add(dot_i8(patch, &weights[o * row_len..][..row_len]));
+                *d = to_i8(requant[o], acc, self.output_zp, self.act_min, self.act_max);
             }
         }
     }
@@ -278,9 +383,9 @@ impl Conv2d {
 
 /// Most output channels a convolution may have (its folded biases are staged on the stack).
 pub const MAX_OUT_CHANNELS: usize = 2048;
-/// Longest input patch (`kh · kw · in_c`) the one-group kernel gathers on the stack; longer ones take
-/// the row-by-row path.
-const MAX_PATCH: usize = 4096;
+/// Longest input patch (`kh · kw · in_c`) the one-group kernels gather on the stack; longer ones take
+/// the row-by-row path (and cannot use the `[kh][kw][in][out]` weights of [`Conv2d::run_in_major`]).
+pub const MAX_PATCH: usize = 4096;
 /// Channels per block of the depthwise kernel.
 const DEPTHWISE_BLOCK: usize = 64;
 /// Most taps (`kh · kw`) of a depthwise kernel.
@@ -345,35 +450,40 @@ impl Pointwise {
         Ok(())
     }
 
+    /// The register-blocked AVX2 kernel ([`gemm_avx2`]) on blocks of pixels; the portable loops for
+    /// layers wider than it stages.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
-        self.compute(input, weights, bias, requant, out);
-    }
-
-    /// The convolution on checked buffers (the same integers whatever the instruction set).
-    #[inline(always)]
-    fn compute(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        use gemm_avx2::PIXELS;
         let (ic, oc) = (self.in_c, self.out_c);
-        // The zero point folded into the bias: bias − zp·Σ_i w[i][o].
-        let mut folded = [0i32; MAX_OUT_CHANNELS];
-        let folded = &mut folded[..oc];
-        folded.copy_from_slice(bias);
-        for row in weights.chunks_exact(oc) {
-            for (f, &w) in folded.iter_mut().zip(row) {
-                *f = f.wrapping_sub(self.input_zp.wrapping_mul(i32::from(w)));
+        if ic > MAX_PATCH {
+            self.compute(input, weights, bias, requant, out);
+            return;
+        }
+        let mut staged = [MaybeUninit::uninit(); MAX_OUT_CHANNELS / requant_avx2::LANES];
+        let q = gemm_avx2::Output::new(requant, &mut staged, self.output_zp, self.act_min, self.act_max);
+        for (x, dst) in input.chunks(PIXELS * ic).zip(out.chunks_mut(PIXELS * oc)) {
+            if dst.len() == PIXELS * oc {
+                gemm_avx2::pointwise_pixels::<PIXELS>(x, self.input_zp, weights, bias, q, dst);
+            } else {
+                for (x, d) in x.chunks_exact(ic).zip(dst.chunks_exact_mut(oc)) {
+                    gemm_avx2::pointwise_pixels::<1>(x, self.input_zp, weights, bias, q, d);
+                }
             }
         }
+    }
+
+    /// The convolution on checked buffers, portable (the same integers as the AVX2 kernel).
+    fn compute(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        let (ic, oc) = (self.in_c, self.out_c);
+        let mut folded = [0i32; MAX_OUT_CHANNELS];
+        let folded = &mut folded[..oc];
+        in_major::fold_zero_point(bias, weights, self.input_zp, folded);
         let mut acc = [0i32; MAX_OUT_CHANNELS];
         let acc = &mut acc[..oc];
         for (x, dst) in input.chunks_exact(ic).zip(out.chunks_exact_mut(oc)) {
-            acc.copy_from_slice(folded);
-            for (&xi, row) in x.iter().zip(weights.chunks_exact(oc)) {
-                let xi = i32::from(xi);
-                for (a, &w) in acc.iter_mut().zip(row) {
-                    *a = a.wrapping_add(xi * i32::from(w));
-                }
-            }
+            in_major::accumulate(x, weights, folded, acc);
             for ((d, &a), &rq) in dst.iter_mut().zip(acc.iter()).zip(requant) {
                 *d = to_i8(rq, a, self.output_zp, self.act_min, self.act_max);
             }
@@ -696,6 +806,68 @@ mod tests {
             assert_eq!(out, conv_direct(&p, &x, &w, &bias, &rq), "case {k}");
             assert!(out.iter().any(|&v| v != out[0]), "case {k} is degenerate");
         }
+    }
+
+    #[test]
+    fn in_major_weights_give_the_same_integers_portable_and_avx2() {
+        let mut rng = Rng(31);
+        // One group: borders, strides, windows wholly in padding, odd channel counts, output
+        // channels below, at and past a vector of 8, pixel counts not a multiple of 4, and an input
+        // zero point at both ends of the int8 range (the staged `x − zp` spans [−255, 255]).
+        let cases = [
+            ([24, 32, 4], 8, 3, 2, 1, -128),
+            ([6, 8, 32], 16, 3, 1, 1, 127),
+            ([3, 4, 48], 24, 3, 1, 1, 5),
+            ([7, 9, 3], 13, 3, 1, 1, -9),
+            ([9, 7, 5], 3, 5, 2, 2, 0),
+            ([2, 3, 5], 7, 3, 1, 3, 40),
+            ([5, 5, 17], 40, 1, 1, 0, -60),
+        ];
+        for (k, &(hwc, oc, kernel, stride, pad, zp)) in cases.iter().enumerate() {
+            let p = Conv2d { input_zp: zp, output_zp: -3, act_min: -110, ..conv(hwc, oc, kernel, stride, pad, 1) };
+            let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
+            let w: std::vec::Vec<i8> = (0..p.weight_len()).map(|_| rng.i8()).collect();
+            let n = p.patch_len();
+            let w_io: std::vec::Vec<i8> = (0..n * oc).map(|j| w[(j % oc) * n + j / oc]).collect();
+            let bias: std::vec::Vec<i32> = (0..oc).map(|_| rng.i8() as i32 * 300).collect();
+            let rq: std::vec::Vec<Requant> =
+                (0..oc).map(|_| Requant::from_real(rng.uniform(1e-4, 3e-3)).unwrap()).collect();
+            let len = p.out_hwc.iter().product();
+            let mut want = std::vec![0i8; len];
+            p.run(&x, &w, &bias, &rq, &mut want).unwrap();
+            assert!(want.iter().any(|&v| v != want[0]), "case {k} is degenerate");
+            let mut got = std::vec![0i8; len];
+            p.run_in_major(&x, &w_io, &bias, &rq, &mut got).unwrap();
+            assert_eq!(got, want, "case {k}, dispatched");
+            got.fill(0);
+            p.in_major(&x, &w_io, &bias, &rq, &mut got);
+            assert_eq!(got, want, "case {k}, portable");
+            #[cfg(target_arch = "x86_64")]
+            if crate::cpu::has_avx2() {
+                got.fill(0);
+                // SAFETY: the CPU supports AVX2, checked just above.
+                unsafe { p.in_major_avx2(&x, &w_io, &bias, &rq, &mut got) };
+                assert_eq!(got, want, "case {k}, AVX2");
+            }
+            if kernel == 1 && stride == 1 && pad == 0 {
+                let pw = Pointwise {
+                    pixels: hwc[0] * hwc[1],
+                    in_c: hwc[2],
+                    out_c: oc,
+                    input_zp: zp,
+                    output_zp: -3,
+                    act_min: -110,
+                    act_max: 127,
+                };
+                got.fill(0);
+                pw.compute(&x, &w_io, &bias, &rq, &mut got);
+                assert_eq!(got, want, "case {k}, pointwise portable");
+            }
+        }
+        let grouped = conv([4, 4, 4], 4, 3, 1, 1, 2);
+        let err =
+            grouped.run_in_major(&[0; 64], &[0; 72], &[0; 4], &[Requant { multiplier: 0, shift: 0 }; 4], &mut [0; 64]);
+        assert_eq!(err, Err(KernelError { what: "groups" }));
     }
 
     #[test]
