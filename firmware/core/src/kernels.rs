@@ -14,6 +14,10 @@ use crate::quant::{Requant, to_i8};
 use core::mem::MaybeUninit;
 
 #[cfg(target_arch = "x86_64")]
+mod depthwise_avx2;
+#[cfg(target_arch = "x86_64")]
+mod elementwise_avx2;
+#[cfg(target_arch = "x86_64")]
 mod gemm_avx2;
 mod in_major;
 #[cfg(target_arch = "x86_64")]
@@ -158,9 +162,16 @@ impl Conv2d {
         Ok(())
     }
 
+    /// [`Conv2d::compute`] compiled for AVX2, with the depthwise kernel of [`depthwise_avx2`] for
+    /// channel counts that are multiples of 8.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        let [_, _, c] = self.in_hwc;
+        if self.groups == c && self.out_hwc[2] == c && c % requant_avx2::LANES == 0 {
+            depthwise_avx2::depthwise(self, input, weights, bias, requant, out);
+            return;
+        }
         self.compute(input, weights, bias, requant, out);
     }
 
@@ -572,11 +583,24 @@ pub fn mul(
 ) -> Result<(), KernelError> {
     check(a.len() == out.len() && !b.is_empty() && a.len().is_multiple_of(b.len()), "operand length")?;
     check(zero_point_ok(a_zp) && zero_point_ok(b_zp) && zero_point_ok(output_zp), "zero point")?;
-    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b.iter().cycle()) {
-        let acc = (i32::from(x) - a_zp) * (i32::from(y) - b_zp);
-        *o = to_i8(requant, acc, output_zp, -128, 127);
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::has_avx2() {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { elementwise_avx2::mul(a, a_zp, b, b_zp, requant, output_zp, out) };
+        return Ok(());
     }
+    mul_portable(a, a_zp, b, b_zp, requant, output_zp, out);
     Ok(())
+}
+
+/// [`mul`] on checked buffers, portable (the same integers as the AVX2 kernel).
+fn mul_portable(a: &[i8], a_zp: i32, b: &[i8], b_zp: i32, requant: Requant, output_zp: i32, out: &mut [i8]) {
+    for (x, o) in a.chunks_exact(b.len()).zip(out.chunks_exact_mut(b.len())) {
+        for ((o, &x), &y) in o.iter_mut().zip(x).zip(b) {
+            let acc = (i32::from(x) - a_zp) * (i32::from(y) - b_zp);
+            *o = to_i8(requant, acc, output_zp, -128, 127);
+        }
+    }
 }
 
 /// Concatenates HWC tensors of `pixels` positions along channels: `inputs[k] = (data, channels,
@@ -868,6 +892,38 @@ mod tests {
         let err =
             grouped.run_in_major(&[0; 64], &[0; 72], &[0; 4], &[Requant { multiplier: 0, shift: 0 }; 4], &mut [0; 64]);
         assert_eq!(err, Err(KernelError { what: "groups" }));
+    }
+
+    #[test]
+    fn mul_and_depthwise_give_the_same_integers_portable_and_avx2() {
+        let mut rng = Rng(77);
+        // Element-wise, per channel with and without a tail past 8, multipliers below and above 1.
+        for (n, period, m) in [(37, 37, 0.004), (96, 12, 0.3), (64, 8, 2.5), (5, 5, 0.02)] {
+            let a: std::vec::Vec<i8> = (0..n).map(|_| rng.i8()).collect();
+            let b: std::vec::Vec<i8> = (0..period).map(|_| rng.i8()).collect();
+            let rq = Requant::from_real(m).unwrap();
+            let (mut want, mut got) = (std::vec![0i8; n], std::vec![0i8; n]);
+            mul_portable(&a, -128, &b, 17, rq, -5, &mut want);
+            mul(&a, -128, &b, 17, rq, -5, &mut got).unwrap();
+            assert_eq!(got, want, "mul of {n} by {period}");
+            assert!(want.iter().any(|&v| v != want[0]));
+        }
+        // Depthwise: the AVX2 kernel takes channel counts that are multiples of 8.
+        for (hwc, kernel, stride, pad) in [([24, 32, 8], 3, 1, 1), ([7, 9, 48], 3, 2, 1), ([3, 4, 16], 5, 1, 2)] {
+            let c = hwc[2];
+            let p = Conv2d { input_zp: 9, output_zp: -7, act_min: -128, ..conv(hwc, c, kernel, stride, pad, c) };
+            let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
+            let w: std::vec::Vec<i8> = (0..p.weight_len()).map(|_| rng.i8()).collect();
+            let bias: std::vec::Vec<i32> = (0..c).map(|_| rng.i8() as i32 * 50).collect();
+            let rq: std::vec::Vec<Requant> =
+                (0..c).map(|_| Requant::from_real(rng.uniform(1e-3, 2e-2)).unwrap()).collect();
+            let len = p.out_hwc.iter().product();
+            let (mut want, mut got) = (std::vec![0i8; len], std::vec![0i8; len]);
+            p.compute(&x, &w, &bias, &rq, &mut want);
+            p.run(&x, &w, &bias, &rq, &mut got).unwrap();
+            assert_eq!(got, want, "depthwise {hwc:?} k{kernel} s{stride} p{pad}");
+            assert!(want.iter().any(|&v| v != want[0]));
+        }
     }
 
     #[test]

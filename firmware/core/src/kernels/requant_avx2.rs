@@ -1,14 +1,19 @@
-//! [`to_i8`](crate::quant::to_i8) on 8 accumulators at once (AVX2), bit for bit: the 64-bit product
-//! `acc · multiplier` (`vpmuldq`, even and odd lanes apart), the rounding constant `2^(right − 1)`,
-//! an exact arithmetic shift right built from the logical one (`((v ⊕ 2^63) >> right) − (2^63 >>
-//! right)`), the clamp to the output range in 64 bits (so even multipliers above 1 saturate as the
-//! scalar code does), then the zero point and the narrowing to int8.
+//! [`to_i8`](crate::quant::to_i8) on 8 accumulators at once (AVX2), bit for bit. The 64-bit products
+//! `acc · multiplier` (`vpmuldq`, even and odd channels apart) plus the rounding constant
+//! `2^(right − 1)` are exact; then, per block of 8 channels:
+//!
+//! - when every channel shifts right by at least 32 (multipliers below ½, the usual case), the high
+//!   halves of the products are `⌊v / 2^32⌋`, and an int32 arithmetic shift by `right − 32` finishes
+//!   the division; the result fits in int32, so the zero point and the clamp are int32 operations;
+//! - otherwise an exact 64-bit arithmetic shift is built from the logical one
+//!   (`((v ⊕ 2^63) >> right) − (2^63 >> right)`) and the clamp runs in 64 bits, so multipliers of ½
+//!   and above saturate as the scalar code does.
 
 use core::arch::x86_64::{
     __m256i, _mm256_add_epi32, _mm256_add_epi64, _mm256_blend_epi32, _mm256_blendv_epi8, _mm256_cmpgt_epi64,
-    _mm256_extract_epi32, _mm256_loadu_si256, _mm256_mul_epi32, _mm256_packs_epi16, _mm256_packs_epi32,
-    _mm256_set1_epi32, _mm256_set1_epi64x, _mm256_setzero_si256, _mm256_slli_epi64, _mm256_srli_epi64,
-    _mm256_srlv_epi64, _mm256_sub_epi64, _mm256_xor_si256,
+    _mm256_extract_epi32, _mm256_loadu_si256, _mm256_max_epi32, _mm256_min_epi32, _mm256_mul_epi32, _mm256_packs_epi16,
+    _mm256_packs_epi32, _mm256_set1_epi32, _mm256_set1_epi64x, _mm256_setzero_si256, _mm256_slli_epi64,
+    _mm256_srav_epi32, _mm256_srli_epi64, _mm256_srlv_epi64, _mm256_sub_epi64, _mm256_xor_si256,
 };
 
 use core::mem::MaybeUninit;
@@ -18,22 +23,29 @@ use crate::quant::Requant;
 /// Channels per block.
 pub(super) const LANES: usize = 8;
 
-/// The requantisation of 8 channels in vector form: multipliers, and per 64-bit lane (even channels
-/// 0, 2, 4, 6 and odd channels 1, 3, 5, 7 apart) the shift, the rounding constant and the shifted
-/// sign bit. A channel whose shift is outside what `to_i8` accepts gets multiplier 0 and shift 1,
-/// which yields 0 as `to_i8` does.
+/// The requantisation of 8 channels in vector form. Per 64-bit lane (even channels 0, 2, 4, 6 and
+/// odd channels 1, 3, 5, 7 apart, the odd ones already in the low halves): the multiplier, the
+/// rounding constant, the shift and the shifted sign bit; and the shifts less 32 in channel order.
+/// A channel whose shift is outside what `to_i8` accepts gets multiplier 0 and shift 32, which
+/// yields 0 as `to_i8` does.
 #[derive(Clone, Copy)]
 pub(super) struct RequantBlock {
-    multiplier: __m256i,
-    right: [__m256i; 2],
+    multiplier: [__m256i; 2],
     round: [__m256i; 2],
+    right: [__m256i; 2],
     sign: [__m256i; 2],
+    right_less_32: __m256i,
+    /// Whether every shift is at least 32 (the int32 path).
+    narrow: bool,
 }
 
 /// The output zero point and clamp of a layer, in the vector forms [`requantise`] needs.
 #[derive(Clone, Copy)]
 pub(super) struct OutputRange {
     zero_point: __m256i,
+    /// `act_min` and `act_max` in every 32-bit lane.
+    min: __m256i,
+    max: __m256i,
     /// `act_min − zp` and `act_max − zp` in every 64-bit lane.
     lo: __m256i,
     hi: __m256i,
@@ -45,6 +57,8 @@ impl OutputRange {
     pub(super) fn new(zp: i32, lo: i8, hi: i8) -> Self {
         Self {
             zero_point: _mm256_set1_epi32(zp),
+            min: _mm256_set1_epi32(i32::from(lo)),
+            max: _mm256_set1_epi32(i32::from(hi)),
             lo: _mm256_set1_epi64x(i64::from(lo) - i64::from(zp)),
             hi: _mm256_set1_epi64x(i64::from(hi) - i64::from(zp)),
         }
@@ -52,31 +66,48 @@ impl OutputRange {
 }
 
 impl RequantBlock {
-    /// The block of the 8 channels `rq` (needs `rq.len() ≥ 8`; later entries are ignored).
+    /// The block of the 8 channels `rq` (later entries are ignored; missing ones give 0).
     #[target_feature(enable = "avx2")]
     pub(super) fn new(rq: &[Requant]) -> Self {
-        let mut multiplier = [0i32; LANES];
-        let mut right = [[1i64; 4]; 2];
+        let mut multiplier = [[0i64; 4]; 2];
+        let mut right = [[32i64; 4]; 2];
+        let mut right_less_32 = [0i32; LANES];
         for (k, r) in rq.iter().take(LANES).enumerate() {
             let s = 31 - r.shift;
-            let (m, s) = if (1..=62).contains(&s) { (r.multiplier, s) } else { (0, 1) };
-            multiplier[k] = m;
+            let (m, s) = if (1..=62).contains(&s) { (r.multiplier, s) } else { (0, 32) };
+            multiplier[k % 2][k / 2] = i64::from(m);
             right[k % 2][k / 2] = i64::from(s);
+            right_less_32[k] = (s - 32).max(0);
         }
-        let lanes = |v: [i64; 4]| {
-            // SAFETY: a 32-byte unaligned load of a 32-byte array.
-            unsafe { _mm256_loadu_si256(v.as_ptr().cast::<__m256i>()) }
-        };
-        let round = right.map(|r| lanes(r.map(|s| 1i64 << (s - 1))));
-        let sign = right.map(|r| lanes(r.map(|s| (i64::MIN as u64 >> s) as i64)));
         Self {
-            // SAFETY: as above.
-            multiplier: unsafe { _mm256_loadu_si256(multiplier.as_ptr().cast::<__m256i>()) },
-            right: right.map(lanes),
-            round,
-            sign,
+            multiplier: multiplier.map(|m| load_i64(&m)),
+            round: right.map(|r| load_i64(&r.map(|s| 1i64 << (s - 1)))),
+            right: right.map(|r| load_i64(&r)),
+            sign: right.map(|r| load_i64(&r.map(|s| (i64::MIN as u64 >> s) as i64))),
+            right_less_32: load_i32(&right_less_32),
+            narrow: right.iter().flatten().all(|&s| s >= 32),
         }
     }
+
+    /// The same requantisation for all 8 lanes (a per-tensor multiplier).
+    #[target_feature(enable = "avx2")]
+    pub(super) fn splat(rq: Requant) -> Self {
+        Self::new(&[rq; LANES])
+    }
+}
+
+/// A 32-byte unaligned load of 4 `i64`.
+#[target_feature(enable = "avx2")]
+fn load_i64(v: &[i64; 4]) -> __m256i {
+    // SAFETY: the array is 32 bytes long.
+    unsafe { _mm256_loadu_si256(v.as_ptr().cast::<__m256i>()) }
+}
+
+/// A 32-byte unaligned load of 8 `i32`.
+#[target_feature(enable = "avx2")]
+fn load_i32(v: &[i32; 8]) -> __m256i {
+    // SAFETY: the array is 32 bytes long.
+    unsafe { _mm256_loadu_si256(v.as_ptr().cast::<__m256i>()) }
 }
 
 /// Writes the [`RequantBlock`] of every full 8 channels of `requant` into `slots` (as many as fit)
@@ -95,24 +126,33 @@ pub(super) fn stage<'a>(requant: &[Requant], slots: &'a mut [MaybeUninit<Requant
 /// The 8 int8 outputs of the 8 accumulators `acc` (channel order), as `to_i8` gives them.
 #[target_feature(enable = "avx2")]
 pub(super) fn requantise(acc: __m256i, b: &RequantBlock, out: &OutputRange) -> [i8; LANES] {
-    let top = _mm256_set1_epi64x(i64::MIN);
-    // Even channels sit in the low halves of the 64-bit lanes; shift the odd ones down to join them.
-    let halves = [(acc, b.multiplier), (_mm256_srli_epi64::<32>(acc), _mm256_srli_epi64::<32>(b.multiplier))];
-    let mut scaled = [acc; 2];
-    for (k, (a, m)) in halves.into_iter().enumerate() {
-        let v = _mm256_add_epi64(_mm256_mul_epi32(a, m), b.round[k]);
-        let shifted = _mm256_sub_epi64(_mm256_srlv_epi64(_mm256_xor_si256(v, top), b.right[k]), b.sign[k]);
-        let s = _mm256_blendv_epi8(shifted, out.lo, _mm256_cmpgt_epi64(out.lo, shifted));
-        scaled[k] = _mm256_blendv_epi8(s, out.hi, _mm256_cmpgt_epi64(s, out.hi));
-    }
-    // Odd results back into the high halves: 8 int32 in channel order, within [lo, hi] after the
-    // zero point, so the saturating packs below do not change them.
-    let v = _mm256_blend_epi32::<0b1010_1010>(scaled[0], _mm256_slli_epi64::<32>(scaled[1]));
-    let v = _mm256_add_epi32(v, out.zero_point);
+    // The odd channels shifted down into the low halves of the 64-bit lanes, next to the even ones.
+    let odd = _mm256_srli_epi64::<32>(acc);
+    let v = [
+        _mm256_add_epi64(_mm256_mul_epi32(acc, b.multiplier[0]), b.round[0]),
+        _mm256_add_epi64(_mm256_mul_epi32(odd, b.multiplier[1]), b.round[1]),
+    ];
+    let v = if b.narrow {
+        // High halves ⌊v / 2^32⌋ into channel order, then the rest of the shift in int32.
+        let high = _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<32>(v[0]), v[1]);
+        let r = _mm256_add_epi32(_mm256_srav_epi32(high, b.right_less_32), out.zero_point);
+        _mm256_min_epi32(_mm256_max_epi32(r, out.min), out.max)
+    } else {
+        let top = _mm256_set1_epi64x(i64::MIN);
+        let mut scaled = v;
+        for (k, s) in scaled.iter_mut().enumerate() {
+            let shifted = _mm256_sub_epi64(_mm256_srlv_epi64(_mm256_xor_si256(v[k], top), b.right[k]), b.sign[k]);
+            let c = _mm256_blendv_epi8(shifted, out.lo, _mm256_cmpgt_epi64(out.lo, shifted));
+            *s = _mm256_blendv_epi8(c, out.hi, _mm256_cmpgt_epi64(c, out.hi));
+        }
+        // Odd results back into the high halves: 8 int32 in channel order.
+        let r = _mm256_blend_epi32::<0b1010_1010>(scaled[0], _mm256_slli_epi64::<32>(scaled[1]));
+        _mm256_add_epi32(r, out.zero_point)
+    };
+    // Within [act_min, act_max] now, so the saturating packs do not change the values.
     let p = _mm256_packs_epi16(_mm256_packs_epi32(v, v), _mm256_setzero_si256());
     let (lo, hi) = (_mm256_extract_epi32::<0>(p) as u32, _mm256_extract_epi32::<4>(p) as u32);
-    let bytes = (u64::from(lo) | (u64::from(hi) << 32)).to_le_bytes();
-    bytes.map(|b| b as i8)
+    (u64::from(lo) | (u64::from(hi) << 32)).to_le_bytes().map(|b| b as i8)
 }
 
 #[cfg(test)]
@@ -129,7 +169,7 @@ mod tests {
         }
         // Multipliers below and above 1 (whose products overflow int32 before the clamp), the
         // extremes `Requant` allows, and shifts `to_i8` rejects (output 0 before the zero point).
-        let mut rqs: std::vec::Vec<Requant> = [1e-9, 3e-5, 0.0123, 0.3, 0.9999, 1.7, 17.5, 3e5, 1e9]
+        let mut rqs: std::vec::Vec<Requant> = [1e-9, 3e-5, 0.0123, 0.3, 0.4999, 0.5, 0.9999, 1.7, 17.5, 3e5, 1e9]
             .iter()
             .map(|&m| Requant::from_real(m).unwrap())
             .collect();
@@ -148,11 +188,17 @@ mod tests {
             state ^= state << 17;
             state
         };
+        // Blocks drawn from the multipliers below ½ (and the rejected shifts) take the int32 path,
+        // the others (almost always) the 64-bit one.
+        let narrow: std::vec::Vec<Requant> =
+            rqs.iter().copied().filter(|r| r.shift <= -1 || !(1..=62).contains(&(31 - r.shift))).collect();
+        assert!(narrow.len() >= 5 && narrow.len() < rqs.len());
         for (zp, lo, hi) in [(0, -128, 127), (-128, -128, 127), (127, 0, 127), (5, -100, 6), (-3, -3, 3)] {
             // SAFETY: the CPU has AVX2 (checked at the top).
             let range = unsafe { OutputRange::new(zp, lo, hi) };
-            for _ in 0..400 {
-                let rq: [Requant; LANES] = core::array::from_fn(|_| rqs[next() as usize % rqs.len()]);
+            for case in 0..800 {
+                let pool = if case % 2 == 0 { &narrow } else { &rqs };
+                let rq: [Requant; LANES] = core::array::from_fn(|_| pool[next() as usize % pool.len()]);
                 let acc: [i32; LANES] = core::array::from_fn(|_| match next() % 3 {
                     0 => accs[next() as usize % accs.len()],
                     1 => next() as i32,
