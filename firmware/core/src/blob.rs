@@ -9,6 +9,7 @@
 //! overlapping outputs). It returns a typed [`BlobError`] for any malformed input and never panics or
 //! reads out of bounds; [`Blob::run`] then only executes.
 
+use core::mem::MaybeUninit;
 use core::ops::Range;
 
 use crc::{CRC_32_ISO_HDLC, Crc};
@@ -633,14 +634,18 @@ impl<'a> Blob<'a> {
         match op.code {
             OpCode::Conv2d | OpCode::FullyConnected => {
                 let (x, w, b, q) = (t(0)?, t(1)?, t(2)?, t(3)?);
-                let mut rq = [Requant { multiplier: 0, shift: 0 }; MAX_CHANNELS];
-                let mut bias = [0i32; MAX_CHANNELS];
+                // Staged uninitialised: only the layer's own channels are decoded, so the 24 KiB
+                // of stack are not zeroed for every layer.
+                let mut bias_slots = [MaybeUninit::<i32>::uninit(); MAX_CHANNELS];
                 let bb = self.const_bytes(&b);
-                let n = b.elems();
-                for (k, slot) in bias.iter_mut().enumerate().take(n) {
-                    *slot = i32_at(bb, 4 * k)?;
-                }
-                let nq = self.requant_table(&q, &mut rq)?;
+                let bias = init_prefix(&mut bias_slots, (0..b.elems()).map(|k| i32_at(bb, 4 * k)))?;
+                let mut rq_slots = [MaybeUninit::<Requant>::uninit(); MAX_CHANNELS];
+                let qb = self.const_bytes(&q);
+                let rq = init_prefix(
+                    &mut rq_slots,
+                    (0..q.len as usize / 8)
+                        .map(|k| Some(Requant { multiplier: i32_at(qb, 8 * k)?, shift: i32_at(qb, 8 * k + 4)? })),
+                )?;
                 let weights = as_i8(self.const_bytes(&w));
                 let input = read(x.range())?;
                 if op.code == OpCode::Conv2d && op.params[7] == 1 {
@@ -654,11 +659,11 @@ impl<'a> Blob<'a> {
                         act_min: op.act_min,
                         act_max: op.act_max,
                     };
-                    pw.run(input, weights, &bias[..n], &rq[..nq], out).ok()
+                    pw.run(input, weights, bias, rq, out).ok()
                 } else if op.code == OpCode::Conv2d && op.params[7] == 2 {
-                    self.conv(&op, &x, &out_t)?.run_in_major(input, weights, &bias[..n], &rq[..nq], out).ok()
+                    self.conv(&op, &x, &out_t)?.run_in_major(input, weights, bias, rq, out).ok()
                 } else if op.code == OpCode::Conv2d {
-                    self.conv(&op, &x, &out_t)?.run(input, weights, &bias[..n], &rq[..nq], out).ok()
+                    self.conv(&op, &x, &out_t)?.run(input, weights, bias, rq, out).ok()
                 } else {
                     let fc = FullyConnected {
                         in_len: x.elems(),
@@ -668,7 +673,7 @@ impl<'a> Blob<'a> {
                         act_min: op.act_min,
                         act_max: op.act_max,
                     };
-                    fc.run(input, weights, &bias[..n], &rq[..nq], out).ok()
+                    fc.run(input, weights, bias, rq, out).ok()
                 }
             }
             OpCode::Add => {
@@ -727,6 +732,18 @@ impl<'a> Blob<'a> {
 }
 
 /// The blob's int8 constants, stored as bytes, as `i8`.
+/// Writes the items into the first slots and returns them as initialised; `None` if an item is
+/// `None` or there are more items than slots.
+fn init_prefix<T: Copy>(slots: &mut [MaybeUninit<T>], items: impl Iterator<Item = Option<T>>) -> Option<&[T]> {
+    let mut n = 0;
+    for item in items {
+        slots.get_mut(n)?.write(item?);
+        n += 1;
+    }
+    // SAFETY: the first `n` slots were written just above, and `MaybeUninit<T>` has `T`'s layout.
+    Some(unsafe { core::slice::from_raw_parts(slots.as_ptr().cast::<T>(), n) })
+}
+
 fn as_i8(bytes: &[u8]) -> &[i8] {
     // SAFETY: `u8` and `i8` have the same size, alignment and validity, and the borrow is kept.
     unsafe { core::slice::from_raw_parts(bytes.as_ptr().cast::<i8>(), bytes.len()) }

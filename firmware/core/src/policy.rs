@@ -20,6 +20,9 @@ use crate::blob::{Blob, BlobError, Tensor};
 /// Most values the vector input may hold.
 pub const MAX_VECTOR: usize = 64;
 
+/// Event counts below this are quantised through a table built once per step.
+const COUNT_TABLE: usize = 64;
+
 /// Why a policy step failed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PolicyError {
@@ -98,8 +101,12 @@ impl<'a> Policy<'a> {
         match norm.shared() {
             // The event clip: one triple for the whole stack, read once.
             Some((offset, gain, clip)) => {
+                let quantize_count =
+                    |c: u16| quantize(&self.events, ((f32::from(c) - offset) * gain).clamp(-clip, clip));
+                // Counts are small: tabulate the first few (the same function, so the same bytes).
+                let table: [i8; COUNT_TABLE] = core::array::from_fn(|c| quantize_count(c as u16));
                 for (q, &c) in events_q.iter_mut().zip(counts) {
-                    *q = quantize(&self.events, ((f32::from(c) - offset) * gain).clamp(-clip, clip));
+                    *q = table.get(usize::from(c)).copied().unwrap_or_else(|| quantize_count(c));
                 }
             }
             None => {

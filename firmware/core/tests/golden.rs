@@ -62,3 +62,26 @@ fn the_exported_student_gives_the_golden_actions_bit_for_bit() {
     }
     assert!(distinct.len() > steps.len() / 2, "the golden actions vary ({} distinct)", distinct.len());
 }
+
+#[test]
+fn event_counts_are_quantised_by_the_input_contract_small_and_large() {
+    let bytes = include_bytes!("golden/tiny-student.evb");
+    let blob = Blob::parse(bytes).unwrap();
+    let (offset, gain, clip) = blob.input_norm(0).shared().expect("one event clip for the whole stack");
+    let t = blob.tensor(blob.inputs[0]).unwrap();
+    let mut arena = vec![0i8; blob.arena_len];
+    let mut policy = Policy::new(blob, &mut arena, ActionScaling::for_platform(0.752, 34.0, [6.0, 6.0, 2.0])).unwrap();
+    // Every count up to 300 (the policy tabulates the small ones), then the top of the u16 range.
+    let n = t.len as usize;
+    let counts: Vec<u16> = (0..n).map(|i| if i < 301 { i as u16 } else { u16::MAX - (i % 7) as u16 }).collect();
+    let mut scratch = vec![0i8; n];
+    let vector = vec![0.0; policy.vector_len() - 7];
+    policy.step(&counts, &mut scratch, [1.0, 0.0, 0.0], [0.0; 4], &vector).unwrap();
+    for (&c, &q) in counts.iter().zip(&scratch) {
+        // The contract (docs/formats.md): clip((c − offset)·gain), divide by the scale, round half
+        // away from zero, add the zero point, saturate.
+        let r = (((f32::from(c) - offset) * gain).clamp(-clip, clip) / t.scale).round() as i32;
+        assert_eq!(i32::from(q), (r + t.zero_point).clamp(-128, 127), "count {c}");
+    }
+    assert!(scratch[..301].iter().collect::<std::collections::BTreeSet<_>>().len() > 3, "the counts span levels");
+}
