@@ -125,6 +125,7 @@ pub(super) fn stage<'a>(requant: &[Requant], slots: &'a mut [MaybeUninit<Requant
 
 /// The 8 int8 outputs of the 8 accumulators `acc` (channel order), as `to_i8` gives them.
 #[target_feature(enable = "avx2")]
+#[inline]
 pub(super) fn requantise(acc: __m256i, b: &RequantBlock, out: &OutputRange) -> [i8; LANES] {
     // The odd channels shifted down into the low halves of the 64-bit lanes, next to the even ones.
     let odd = _mm256_srli_epi64::<32>(acc);
