@@ -146,6 +146,7 @@ impl Conv2d {
         let [kh, kw] = self.kernel_hw;
         let [sh, sw] = self.stride_hw;
         let g = self.groups;
+        check(ic >= 1 && oc >= 1, "channels")?;
         check(g >= 1 && ic % g == 0 && oc % g == 0, "groups")?;
         let small = |v: usize| (1..=65_535).contains(&v);
         check(small(kh) && small(kw) && small(sh) && small(sw), "kernel or stride")?;
@@ -446,6 +447,7 @@ impl Pointwise {
         out: &mut [i8],
     ) -> Result<(), KernelError> {
         let (ic, oc) = (self.in_c, self.out_c);
+        check(ic >= 1 && oc >= 1, "channels")?;
         check(zero_point_ok(self.input_zp) && zero_point_ok(self.output_zp), "zero point")?;
         check(product(&[self.pixels, ic]) == Some(input.len()), "input")?;
         check(product(&[self.pixels, oc]) == Some(out.len()), "output")?;
@@ -562,12 +564,26 @@ pub const ADD_LEFT_SHIFT: u32 = 20;
 pub fn add(a: &[i8], qa: Operand, b: &[i8], qb: Operand, output_zp: i32, out: &mut [i8]) -> Result<(), KernelError> {
     check(a.len() == out.len() && b.len() == out.len(), "operand length")?;
     check(zero_point_ok(qa.zero_point) && zero_point_ok(qb.zero_point) && zero_point_ok(output_zp), "zero point")?;
+    #[cfg(target_arch = "x86_64")]
+    let done = if crate::cpu::has_avx2() {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { elementwise_avx2::add(a, qa, b, qb, output_zp, out) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    add_portable(&a[done..], qa, &b[done..], qb, output_zp, &mut out[done..]);
+    Ok(())
+}
+
+/// [`add`] on checked buffers, portable (the same integers as the AVX2 kernel).
+fn add_portable(a: &[i8], qa: Operand, b: &[i8], qb: Operand, output_zp: i32, out: &mut [i8]) {
     for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
         let ta = qa.requant.apply((i32::from(x) - qa.zero_point) << ADD_LEFT_SHIFT);
         let tb = qb.requant.apply((i32::from(y) - qb.zero_point) << ADD_LEFT_SHIFT);
         *o = (ta.saturating_add(tb).saturating_add(output_zp)).clamp(-128, 127) as i8;
     }
-    Ok(())
 }
 
 /// Element-wise `out = a · b` in real terms; `requant` is `s_a · s_b / s_out`. `b` may also be one
@@ -620,18 +636,40 @@ pub fn concat_channels(
         check(zero_point_ok(q.zero_point), "zero point")?;
     }
     let mut offset = 0;
-    for (data, c, q) in inputs {
-        for p in 0..pixels {
-            let src = &data[p * c..][..*c];
-            let dst = &mut out[p * total + offset..][..*c];
-            for (o, &x) in dst.iter_mut().zip(src) {
-                let t = q.requant.apply((i32::from(x) - q.zero_point) << ADD_LEFT_SHIFT);
-                *o = t.saturating_add(output_zp).clamp(-128, 127) as i8;
-            }
+    for &(data, c, q) in inputs {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU supports AVX2, checked first.
+        if crate::cpu::has_avx2() && unsafe { elementwise_avx2::concat_part(data, c, q, total, offset, output_zp, out) }
+        {
+            offset += c;
+            continue;
         }
+        concat_part_portable(data, c, q, total, offset, output_zp, out);
         offset += c;
     }
     Ok(())
+}
+
+/// One input of [`concat_channels`] on checked buffers, portable: `data` (`c` channels a pixel)
+/// rescaled into channels `offset..offset + c` of `total` (the same integers as the AVX2 kernel).
+fn concat_part_portable(
+    data: &[i8],
+    c: usize,
+    q: Operand,
+    total: usize,
+    offset: usize,
+    output_zp: i32,
+    out: &mut [i8],
+) {
+    if c == 0 || offset + c > total {
+        return;
+    }
+    for (src, px) in data.chunks_exact(c).zip(out.chunks_exact_mut(total)) {
+        for (o, &x) in px[offset..offset + c].iter_mut().zip(src) {
+            let t = q.requant.apply((i32::from(x) - q.zero_point) << ADD_LEFT_SHIFT);
+            *o = t.saturating_add(output_zp).clamp(-128, 127) as i8;
+        }
+    }
 }
 
 /// Global average pool of an HWC tensor to `c` values; `requant` is `s_in / (s_out · h · w)`.
@@ -927,6 +965,40 @@ mod tests {
     }
 
     #[test]
+    fn add_and_concat_give_the_same_integers_portable_and_avx2() {
+        let mut rng = Rng(5);
+        let op = |m: f64, zp: i32| Operand {
+            zero_point: zp,
+            requant: Requant::from_real(m / f64::from(1u32 << ADD_LEFT_SHIFT)).unwrap(),
+        };
+        // Usual scales, one large enough to need the portable loop (its terms pass 2^29), lengths
+        // with and without a tail past 8.
+        for (n, ma, mb) in [(37, 0.6, 1.3), (64, 0.02, 0.9), (24, 3e6, 0.5), (5, 0.3, 0.3)] {
+            let a: std::vec::Vec<i8> = (0..n).map(|_| rng.i8()).collect();
+            let b: std::vec::Vec<i8> = (0..n).map(|_| rng.i8()).collect();
+            let (qa, qb) = (op(ma, -20), op(mb, 7));
+            let (mut want, mut got) = (std::vec![0i8; n], std::vec![0i8; n]);
+            add_portable(&a, qa, &b, qb, 3, &mut want);
+            add(&a, qa, &b, qb, 3, &mut got).unwrap();
+            assert_eq!(got, want, "add of {n}, scales {ma}, {mb}");
+            assert!(want.iter().any(|&v| v != want[0]));
+        }
+        for (pixels, ca, cb, ma) in [(12, 24, 24, 0.8), (7, 16, 5, 1.7), (3, 8, 8, 4e6)] {
+            let a: std::vec::Vec<i8> = (0..pixels * ca).map(|_| rng.i8()).collect();
+            let b: std::vec::Vec<i8> = (0..pixels * cb).map(|_| rng.i8()).collect();
+            let (qa, qb) = (op(ma, 11), op(0.4, -128));
+            let total = ca + cb;
+            let mut want = std::vec![0i8; pixels * total];
+            concat_part_portable(&a, ca, qa, total, 0, -9, &mut want);
+            concat_part_portable(&b, cb, qb, total, ca, -9, &mut want);
+            let mut got = std::vec![0i8; pixels * total];
+            concat_channels(&[(&a, ca, qa), (&b, cb, qb)], pixels, -9, &mut got).unwrap();
+            assert_eq!(got, want, "concat of {ca} + {cb}");
+            assert!(want.iter().any(|&v| v != want[0]));
+        }
+    }
+
+    #[test]
     fn pointwise_with_transposed_weights_equals_the_conv() {
         let mut rng = Rng(7);
         for (hwc, oc) in [([3, 5, 8], 48), ([3, 2, 5], 37), ([2, 2, 130], 7), ([4, 1, 1], 3)] {
@@ -1070,5 +1142,11 @@ mod tests {
         let bad = Conv2d { stride_hw: [0, 1], ..p };
         assert_eq!(bad.run(&x, &w, &[0; 4], &rq, &mut out).unwrap_err().what, "kernel or stride");
         assert_eq!(p.macs(), 4 * 4 * 4 * 27);
+        // Zero channels: an error, not an empty loop that slices by zero.
+        let none = Conv2d { in_hwc: [4, 4, 0], ..p };
+        assert_eq!(none.run(&[], &[], &[0; 4], &rq, &mut out).unwrap_err().what, "channels");
+        assert_eq!(none.run_in_major(&[], &[], &[0; 4], &rq, &mut out).unwrap_err().what, "channels");
+        let pw = Pointwise { pixels: 4, in_c: 0, out_c: 3, input_zp: 0, output_zp: 0, act_min: -128, act_max: 127 };
+        assert_eq!(pw.run(&[], &[], &[0; 3], &rq[..3], &mut [0; 12]).unwrap_err().what, "channels");
     }
 }

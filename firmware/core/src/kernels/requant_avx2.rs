@@ -89,6 +89,11 @@ impl RequantBlock {
         }
     }
 
+    /// Whether every shift is at least 32, so [`apply_narrow`] applies.
+    pub(super) fn is_narrow(&self) -> bool {
+        self.narrow
+    }
+
     /// The same requantisation for all 8 lanes (a per-tensor multiplier).
     #[target_feature(enable = "avx2")]
     pub(super) fn splat(rq: Requant) -> Self {
@@ -123,6 +128,30 @@ pub(super) fn stage<'a>(requant: &[Requant], slots: &'a mut [MaybeUninit<Requant
     unsafe { core::slice::from_raw_parts(slots.as_ptr().cast::<RequantBlock>(), n) }
 }
 
+/// `Requant::apply` on 8 accumulators for a block whose every shift is at least 32 (see
+/// [`RequantBlock::is_narrow`]): in that case the result always fits in int32, so nothing saturates.
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(super) fn apply_narrow(acc: __m256i, b: &RequantBlock) -> __m256i {
+    let odd = _mm256_srli_epi64::<32>(acc);
+    narrow_shift(
+        [
+            _mm256_add_epi64(_mm256_mul_epi32(acc, b.multiplier[0]), b.round[0]),
+            _mm256_add_epi64(_mm256_mul_epi32(odd, b.multiplier[1]), b.round[1]),
+        ],
+        b,
+    )
+}
+
+/// `⌊v / 2^right⌋` of the rounded even and odd products `v`, in channel order, for shifts ≥ 32:
+/// the high halves are `⌊v / 2^32⌋`, and an int32 arithmetic shift finishes the division.
+#[target_feature(enable = "avx2")]
+#[inline]
+fn narrow_shift(v: [__m256i; 2], b: &RequantBlock) -> __m256i {
+    let high = _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<32>(v[0]), v[1]);
+    _mm256_srav_epi32(high, b.right_less_32)
+}
+
 /// The 8 int8 outputs of the 8 accumulators `acc` (channel order), as `to_i8` gives them.
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -134,9 +163,7 @@ pub(super) fn requantise(acc: __m256i, b: &RequantBlock, out: &OutputRange) -> [
         _mm256_add_epi64(_mm256_mul_epi32(odd, b.multiplier[1]), b.round[1]),
     ];
     let v = if b.narrow {
-        // High halves ⌊v / 2^32⌋ into channel order, then the rest of the shift in int32.
-        let high = _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<32>(v[0]), v[1]);
-        let r = _mm256_add_epi32(_mm256_srav_epi32(high, b.right_less_32), out.zero_point);
+        let r = _mm256_add_epi32(narrow_shift(v, b), out.zero_point);
         _mm256_min_epi32(_mm256_max_epi32(r, out.min), out.max)
     } else {
         let top = _mm256_set1_epi64x(i64::MIN);
