@@ -245,7 +245,7 @@ impl Conv2d {
         let n = kx_hi.saturating_sub(kx_lo) * ic;
         for ky in (ky_lo..ky_hi).filter(|_| n > 0) {
             let src = &input[((y0 + ky - pt) * iw + x0 + kx_lo - pl) * ic..][..n];
-            patch[(ky * kw + kx_lo) * ic..][..n].copy_from_slice(src);
+            copy_run(&mut patch[(ky * kw + kx_lo) * ic..][..n], src);
         }
     }
 
@@ -403,6 +403,19 @@ const DEPTHWISE_BLOCK: usize = 64;
 /// Most taps (`kh · kw`) of a depthwise kernel.
 pub const MAX_DEPTHWISE_TAPS: usize = 49;
 
+/// `dst.copy_from_slice(src)` (equal lengths), with runs of 8 to 16 values (a stem's 3 taps of a
+/// few channels) as two overlapping 8-byte moves instead of a `memcpy` call.
+#[inline(always)]
+fn copy_run(dst: &mut [i8], src: &[i8]) {
+    let n = src.len().min(dst.len());
+    if (8..=16).contains(&n) {
+        dst[..8].copy_from_slice(&src[..8]);
+        dst[n - 8..n].copy_from_slice(&src[n - 8..n]);
+    } else {
+        dst[..n].copy_from_slice(&src[..n]);
+    }
+}
+
 /// `Σ a·b` over int8 values, wrapping (an int32 accumulator, as the kernels').
 #[inline]
 fn dot_i8(a: &[i8], b: &[i8]) -> i32 {
@@ -536,13 +549,31 @@ impl FullyConnected {
         check(zero_point_ok(self.input_zp) && zero_point_ok(self.output_zp), "zero point")?;
         check(product(&[self.in_len, self.out_len]) == Some(weights.len()), "weights")?;
         check(bias.len() == self.out_len && requant.len() == self.out_len, "bias or requant")?;
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu::has_avx2() {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            unsafe { self.compute_avx2(input, weights, bias, requant, out) };
+            return Ok(());
+        }
+        self.compute(input, weights, bias, requant, out);
+        Ok(())
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
+        self.compute(input, weights, bias, requant, out);
+    }
+
+    /// The layer on checked buffers (the same integers whatever the instruction set).
+    #[inline(always)]
+    fn compute(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
         for (j, o) in out.iter_mut().enumerate() {
             let row = &weights[j * self.in_len..][..self.in_len];
             // Σ (x − zp)·w = Σ x·w − zp·Σw, exact in wrapping i32.
             let acc = bias[j].wrapping_add(dot_i8(input, row)).wrapping_sub(self.input_zp.wrapping_mul(sum_i8(row)));
             *o = to_i8(requant[j], acc, self.output_zp, self.act_min, self.act_max);
         }
-        Ok(())
     }
 }
 
@@ -685,11 +716,41 @@ pub fn global_avg_pool(
     check(product(&[h, w, c]) == Some(input.len()) && h * w > 0, "input")?;
     check(out.len() == c, "output")?;
     check(zero_point_ok(input_zp) && zero_point_ok(output_zp), "zero point")?;
-    for (ch, o) in out.iter_mut().enumerate() {
-        let acc = (0..h * w).fold(0i32, |acc, p| acc.wrapping_add(i32::from(input[p * c + ch]) - input_zp));
-        *o = to_i8(requant, acc, output_zp, -128, 127);
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::has_avx2() {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        unsafe { global_avg_pool_avx2(input, c, input_zp, requant, output_zp, out) };
+        return Ok(());
     }
+    global_avg_pool_sums(input, c, input_zp, requant, output_zp, out);
     Ok(())
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn global_avg_pool_avx2(input: &[i8], c: usize, input_zp: i32, requant: Requant, output_zp: i32, out: &mut [i8]) {
+    global_avg_pool_sums(input, c, input_zp, requant, output_zp, out);
+}
+
+/// [`global_avg_pool`] on checked buffers: per block of channels, the pixels' values summed in one
+/// contiguous pass each, less `zp` per pixel (the same wrapping int32 sum in any order).
+#[inline(always)]
+fn global_avg_pool_sums(input: &[i8], c: usize, input_zp: i32, requant: Requant, output_zp: i32, out: &mut [i8]) {
+    const BLOCK: usize = 64;
+    let pixels = input.len() / c.max(1);
+    let zp_total = input_zp.wrapping_mul(pixels as i32);
+    for (c0, o) in (0..c).step_by(BLOCK).zip(out.chunks_mut(BLOCK)) {
+        let mut acc = [0i32; BLOCK];
+        let acc = &mut acc[..o.len()];
+        for p in 0..pixels {
+            for (a, &x) in acc.iter_mut().zip(&input[p * c + c0..][..o.len()]) {
+                *a = a.wrapping_add(i32::from(x));
+            }
+        }
+        for (d, &a) in o.iter_mut().zip(acc.iter()) {
+            *d = to_i8(requant, a.wrapping_sub(zp_total), output_zp, -128, 127);
+        }
+    }
 }
 
 /// Replaces every value `x` by `lut[x + 128]` (sigmoid, tanh, SiLU… tabulated at export).
@@ -995,6 +1056,29 @@ mod tests {
             concat_channels(&[(&a, ca, qa), (&b, cb, qb)], pixels, -9, &mut got).unwrap();
             assert_eq!(got, want, "concat of {ca} + {cb}");
             assert!(want.iter().any(|&v| v != want[0]));
+        }
+    }
+
+    #[test]
+    fn global_avg_pool_equals_the_per_channel_sum() {
+        let mut rng = Rng(13);
+        // Channel counts below, at and past the kernel's block of 64.
+        for (hwc, zp) in [([12, 16, 48], -128), ([3, 4, 192], 7), ([5, 3, 70], 127), ([1, 1, 3], 0)] {
+            let [h, w, c] = hwc;
+            let x: std::vec::Vec<i8> = (0..h * w * c).map(|_| rng.i8()).collect();
+            let rq = Requant::from_real(0.9 / (h * w) as f64).unwrap();
+            let want: std::vec::Vec<i8> = (0..c)
+                .map(|ch| {
+                    let acc = (0..h * w).fold(0i32, |acc, p| acc.wrapping_add(i32::from(x[p * c + ch]) - zp));
+                    to_i8(rq, acc, 5, -128, 127)
+                })
+                .collect();
+            let mut got = std::vec![0i8; c];
+            global_avg_pool(&x, hwc, zp, rq, 5, &mut got).unwrap();
+            assert_eq!(got, want, "{hwc:?}");
+            got.fill(0);
+            global_avg_pool_sums(&x, c, zp, rq, 5, &mut got);
+            assert_eq!(got, want, "{hwc:?}, portable");
         }
     }
 
