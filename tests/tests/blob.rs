@@ -92,7 +92,8 @@ fn blob_inference_equals_the_kernels_called_directly() {
 
     let mut h1 = [0i8; 96];
     n.conv.run(&input(), &n.w1, &n.b1, &n.rq1, &mut h1).unwrap();
-    kernels::apply_lut(&n.lut, &mut h1);
+    let pre = h1;
+    kernels::apply_lut(&n.lut, &pre, &mut h1).unwrap();
     let mut g = [0i8; 6];
     kernels::global_avg_pool(&h1, [4, 4, 6], 0, n.gap_rq, 0, &mut g).unwrap();
     let fc = FullyConnected { in_len: 6, out_len: 4, input_zp: 0, output_zp: 0, act_min: -128, act_max: 127 };

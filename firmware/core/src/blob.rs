@@ -719,13 +719,8 @@ impl<'a> Blob<'a> {
             OpCode::Lut => {
                 let (x, l) = (t(0)?, t(1)?);
                 let lut_bytes: &[u8; 256] = self.const_bytes(&l).try_into().ok()?;
-                out.copy_from_slice(read(x.range())?);
-                let mut lut = [0i8; 256];
-                for (d, s) in lut.iter_mut().zip(lut_bytes) {
-                    *d = *s as i8;
-                }
-                kernels::apply_lut(&lut, out);
-                Some(())
+                let lut: [i8; 256] = core::array::from_fn(|k| lut_bytes[k] as i8);
+                kernels::apply_lut(&lut, read(x.range())?, out).ok()
             }
         }
     }

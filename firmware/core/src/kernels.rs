@@ -753,11 +753,13 @@ fn global_avg_pool_sums(input: &[i8], c: usize, input_zp: i32, requant: Requant,
     }
 }
 
-/// Replaces every value `x` by `lut[x + 128]` (sigmoid, tanh, SiLU… tabulated at export).
-pub fn apply_lut(lut: &[i8; 256], data: &mut [i8]) {
-    for x in data {
-        *x = lut[(i32::from(*x) + 128) as usize];
+/// `out[i] = lut[input[i] + 128]` (sigmoid, tanh, SiLU… tabulated at export).
+pub fn apply_lut(lut: &[i8; 256], input: &[i8], out: &mut [i8]) -> Result<(), KernelError> {
+    check(input.len() == out.len(), "operand length")?;
+    for (o, &x) in out.iter_mut().zip(input) {
+        *o = lut[usize::from(x as u8 ^ 0x80)];
     }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -1205,7 +1207,8 @@ mod tests {
             *v = (-(i as i32 - 128)).clamp(-128, 127) as i8;
         }
         let mut d = [-128i8, -1, 0, 5, 127];
-        apply_lut(&lut, &mut d);
+        let src = d;
+        apply_lut(&lut, &src, &mut d).unwrap();
         assert_eq!(d, [127, 1, 0, -5, -127]);
     }
 

@@ -62,7 +62,7 @@ pub(super) fn depthwise(
                         acc = _mm256_add_epi32(acc, _mm256_mullo_epi32(_mm256_sub_epi32(x, zp), w[ky * kw + kx]));
                     }
                 }
-                out[(oy * ow + ox) * c + c0..][..LANES].copy_from_slice(&requantise(acc, &rq, &range));
+                requantise(acc, &rq, &range, &mut out[(oy * ow + ox) * c + c0..]);
             }
         }
     }

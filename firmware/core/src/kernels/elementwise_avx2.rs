@@ -8,12 +8,11 @@
 //!   terms can come into play); other layers take the portable loops.
 
 use core::arch::x86_64::{
-    __m256i, _mm_loadl_epi64, _mm256_add_epi32, _mm256_cvtepi8_epi32, _mm256_extract_epi32, _mm256_max_epi32,
-    _mm256_min_epi32, _mm256_mullo_epi32, _mm256_packs_epi16, _mm256_packs_epi32, _mm256_set1_epi32,
-    _mm256_setzero_si256, _mm256_sllv_epi32, _mm256_sub_epi32,
+    __m256i, _mm_loadl_epi64, _mm256_add_epi32, _mm256_cvtepi8_epi32, _mm256_mullo_epi32, _mm256_set1_epi32,
+    _mm256_sllv_epi32, _mm256_sub_epi32,
 };
 
-use super::requant_avx2::{LANES, OutputRange, RequantBlock, apply_narrow, requantise};
+use super::requant_avx2::{LANES, OutputRange, RequantBlock, apply_narrow, requantise, store8};
 use super::{ADD_LEFT_SHIFT, Operand};
 use crate::quant::{Requant, to_i8};
 
@@ -35,7 +34,7 @@ pub(super) fn mul(a: &[i8], a_zp: i32, b: &[i8], b_zp: i32, requant: Requant, ou
                 unsafe { (_mm_loadl_epi64(x.as_ptr().add(k).cast()), _mm_loadl_epi64(b.as_ptr().add(k).cast())) };
             let xv = _mm256_sub_epi32(_mm256_cvtepi8_epi32(xv), za);
             let yv = _mm256_sub_epi32(_mm256_cvtepi8_epi32(yv), zb);
-            o[k..k + LANES].copy_from_slice(&requantise(_mm256_mullo_epi32(xv, yv), &rq, &range));
+            requantise(_mm256_mullo_epi32(xv, yv), &rq, &range, &mut o[k..]);
         }
         for ((d, &xi), &yi) in o[full..].iter_mut().zip(&x[full..]).zip(&b[full..]) {
             *d = to_i8(requant, (i32::from(xi) - a_zp) * (i32::from(yi) - b_zp), output_zp, -128, 127);
@@ -72,15 +71,11 @@ impl Rescale {
     }
 }
 
-/// `t + zp` clamped to int8, 8 lanes into `out[..8]`.
+/// `t + zp` narrowed to int8 (saturating), 8 lanes into `out[..8]`.
 #[target_feature(enable = "avx2")]
 #[inline]
 fn store_i8(t: __m256i, zp: __m256i, out: &mut [i8]) {
-    let v =
-        _mm256_min_epi32(_mm256_max_epi32(_mm256_add_epi32(t, zp), _mm256_set1_epi32(-128)), _mm256_set1_epi32(127));
-    let p = _mm256_packs_epi16(_mm256_packs_epi32(v, v), _mm256_setzero_si256());
-    let (lo, hi) = (_mm256_extract_epi32::<0>(p) as u32, _mm256_extract_epi32::<4>(p) as u32);
-    out[..LANES].copy_from_slice(&(u64::from(lo) | (u64::from(hi) << 32)).to_le_bytes().map(|b| b as i8));
+    store8(_mm256_add_epi32(t, zp), out);
 }
 
 /// [`super::add`] on checked buffers for the vectors of 8; returns how many leading values it wrote

@@ -125,7 +125,7 @@ pub(super) fn pointwise_pixels<const R: usize>(
         }
         let Some(rq) = q.blocks.get(ob / LANES) else { return };
         for (p, a) in acc.iter().enumerate() {
-            out[p * oc + ob..][..LANES].copy_from_slice(&requantise(*a, rq, &q.range));
+            requantise(*a, rq, &q.range, &mut out[p * oc + ob..]);
         }
     }
     // The outputs past the last full vector, one at a time.

@@ -10,10 +10,11 @@
 //!   and above saturate as the scalar code does.
 
 use core::arch::x86_64::{
-    __m256i, _mm256_add_epi32, _mm256_add_epi64, _mm256_blend_epi32, _mm256_blendv_epi8, _mm256_cmpgt_epi64,
-    _mm256_extract_epi32, _mm256_loadu_si256, _mm256_max_epi32, _mm256_min_epi32, _mm256_mul_epi32, _mm256_packs_epi16,
-    _mm256_packs_epi32, _mm256_set1_epi32, _mm256_set1_epi64x, _mm256_setzero_si256, _mm256_slli_epi64,
-    _mm256_srav_epi32, _mm256_srli_epi64, _mm256_srlv_epi64, _mm256_sub_epi64, _mm256_xor_si256,
+    __m128i, __m256i, _mm_packs_epi16, _mm_storel_epi64, _mm256_add_epi32, _mm256_add_epi64, _mm256_blend_epi32,
+    _mm256_blendv_epi8, _mm256_castsi256_si128, _mm256_cmpgt_epi64, _mm256_loadu_si256, _mm256_max_epi32,
+    _mm256_min_epi32, _mm256_mul_epi32, _mm256_packs_epi32, _mm256_permute4x64_epi64, _mm256_set1_epi32,
+    _mm256_set1_epi64x, _mm256_slli_epi64, _mm256_srav_epi32, _mm256_srli_epi64, _mm256_srlv_epi64, _mm256_sub_epi64,
+    _mm256_xor_si256,
 };
 
 use core::mem::MaybeUninit;
@@ -49,6 +50,8 @@ pub(super) struct OutputRange {
     /// `act_min − zp` and `act_max − zp` in every 64-bit lane.
     lo: __m256i,
     hi: __m256i,
+    /// Whether `[act_min, act_max]` is narrower than int8's range.
+    clamps: bool,
 }
 
 impl OutputRange {
@@ -61,6 +64,7 @@ impl OutputRange {
             max: _mm256_set1_epi32(i32::from(hi)),
             lo: _mm256_set1_epi64x(i64::from(lo) - i64::from(zp)),
             hi: _mm256_set1_epi64x(i64::from(hi) - i64::from(zp)),
+            clamps: (lo, hi) != (i8::MIN, i8::MAX),
         }
     }
 }
@@ -152,10 +156,11 @@ fn narrow_shift(v: [__m256i; 2], b: &RequantBlock) -> __m256i {
     _mm256_srav_epi32(high, b.right_less_32)
 }
 
-/// The 8 int8 outputs of the 8 accumulators `acc` (channel order), as `to_i8` gives them.
+/// Writes to `dst[..8]` the 8 int8 outputs of the 8 accumulators `acc` (channel order), as `to_i8`
+/// gives them.
 #[target_feature(enable = "avx2")]
 #[inline]
-pub(super) fn requantise(acc: __m256i, b: &RequantBlock, out: &OutputRange) -> [i8; LANES] {
+pub(super) fn requantise(acc: __m256i, b: &RequantBlock, out: &OutputRange, dst: &mut [i8]) {
     // The odd channels shifted down into the low halves of the 64-bit lanes, next to the even ones.
     let odd = _mm256_srli_epi64::<32>(acc);
     let v = [
@@ -164,7 +169,8 @@ pub(super) fn requantise(acc: __m256i, b: &RequantBlock, out: &OutputRange) -> [
     ];
     let v = if b.narrow {
         let r = _mm256_add_epi32(narrow_shift(v, b), out.zero_point);
-        _mm256_min_epi32(_mm256_max_epi32(r, out.min), out.max)
+        // The narrowing saturates to [−128, 127] by itself; a fused activation clamps tighter.
+        if out.clamps { _mm256_min_epi32(_mm256_max_epi32(r, out.min), out.max) } else { r }
     } else {
         let top = _mm256_set1_epi64x(i64::MIN);
         let mut scaled = v;
@@ -177,10 +183,19 @@ pub(super) fn requantise(acc: __m256i, b: &RequantBlock, out: &OutputRange) -> [
         let r = _mm256_blend_epi32::<0b1010_1010>(scaled[0], _mm256_slli_epi64::<32>(scaled[1]));
         _mm256_add_epi32(r, out.zero_point)
     };
-    // Within [act_min, act_max] now, so the saturating packs do not change the values.
-    let p = _mm256_packs_epi16(_mm256_packs_epi32(v, v), _mm256_setzero_si256());
-    let (lo, hi) = (_mm256_extract_epi32::<0>(p) as u32, _mm256_extract_epi32::<4>(p) as u32);
-    (u64::from(lo) | (u64::from(hi) << 32)).to_le_bytes().map(|b| b as i8)
+    store8(v, dst);
+}
+
+/// Narrows 8 int32 lanes to int8 with saturation (`[−128, 127]`, so values already inside stay as
+/// they are) and writes them to `dst[..8]`.
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(super) fn store8(v: __m256i, dst: &mut [i8]) {
+    // int16 [v0..v3, v0..v3 | v4..v7, v4..v7]; bring v4..v7 next to v0..v3, then to bytes.
+    let w = _mm256_castsi256_si128(_mm256_permute4x64_epi64::<0b1000>(_mm256_packs_epi32(v, v)));
+    let dst = &mut dst[..LANES];
+    // SAFETY: an 8-byte store into an 8-byte slice.
+    unsafe { _mm_storel_epi64(dst.as_mut_ptr().cast::<__m128i>(), _mm_packs_epi16(w, w)) };
 }
 
 #[cfg(test)]
@@ -233,10 +248,11 @@ mod tests {
                     _ => (next() % 2001) as i32 - 1000,
                 });
                 // SAFETY: as above.
-                let got = unsafe {
+                let mut got = [0i8; LANES];
+                unsafe {
                     let block = RequantBlock::new(&rq);
-                    requantise(_mm256_loadu_si256(acc.as_ptr().cast::<__m256i>()), &block, &range)
-                };
+                    requantise(_mm256_loadu_si256(acc.as_ptr().cast::<__m256i>()), &block, &range, &mut got);
+                }
                 let want: [i8; LANES] = core::array::from_fn(|k| to_i8(rq[k], acc[k], zp, lo, hi));
                 assert_eq!(got, want, "acc {acc:?} rq {rq:?} zp {zp} [{lo}, {hi}]");
             }
