@@ -587,6 +587,18 @@ impl<'a> Blob<'a> {
     /// [`Blob::arena_len`]), the output tensor into `output`. Recurrent state is read from and left in
     /// `arena`, so consecutive runs over the same arena are consecutive time steps.
     pub fn run(&self, arena: &mut [i8], inputs: &[&[i8]], output: &mut [i8]) -> Result<(), BlobError> {
+        self.run_with(arena, inputs, output, |_| {})
+    }
+
+    /// [`Blob::run`] that calls `before_op(i)` before op `i` runs and `before_op(n_ops)` after the
+    /// last: a caller with a clock can time every op (`evpilot bench infer --per-op`).
+    pub fn run_with(
+        &self,
+        arena: &mut [i8],
+        inputs: &[&[i8]],
+        output: &mut [i8],
+        mut before_op: impl FnMut(usize),
+    ) -> Result<(), BlobError> {
         let out = self.tensor(self.output).ok_or(BlobError::Io)?;
         if arena.len() != self.arena_len || inputs.len() != self.n_inputs || output.len() != out.len as usize {
             return Err(BlobError::Buffers);
@@ -599,8 +611,10 @@ impl<'a> Blob<'a> {
             arena.get_mut(t.range()).ok_or(BlobError::Io)?.copy_from_slice(data);
         }
         for i in 0..self.n_ops {
+            before_op(i);
             self.run_op(i, arena).ok_or(BlobError::Op(i as u32))?;
         }
+        before_op(self.n_ops);
         output.copy_from_slice(arena.get(out.range()).ok_or(BlobError::Io)?);
         Ok(())
     }

@@ -85,3 +85,24 @@ fn event_counts_are_quantised_by_the_input_contract_small_and_large() {
     }
     assert!(scratch[..301].iter().collect::<std::collections::BTreeSet<_>>().len() > 3, "the counts span levels");
 }
+
+#[test]
+fn the_per_op_hook_sees_every_op_and_changes_nothing() {
+    let bytes = include_bytes!("golden/tiny-student.evb");
+    let blob = Blob::parse(bytes).unwrap();
+    let inputs: Vec<Vec<i8>> = (0..blob.n_inputs)
+        .map(|k| (0..blob.tensor(blob.inputs[k]).unwrap().len).map(|i| (i % 7) as i8).collect())
+        .collect();
+    let refs: Vec<&[i8]> = inputs.iter().map(Vec::as_slice).collect();
+    let out_len = blob.tensor(blob.output).unwrap().len as usize;
+    let (mut a, mut b) = (vec![0i8; blob.arena_len], vec![0i8; blob.arena_len]);
+    let (mut want, mut got) = (vec![0i8; out_len], vec![0i8; out_len]);
+    let mut seen = Vec::new();
+    for _ in 0..3 {
+        blob.run(&mut a, &refs, &mut want).unwrap();
+        seen.clear();
+        blob.run_with(&mut b, &refs, &mut got, |i| seen.push(i)).unwrap();
+        assert_eq!(got, want);
+    }
+    assert_eq!(seen, (0..=blob.n_ops()).collect::<Vec<_>>());
+}

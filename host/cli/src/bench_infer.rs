@@ -36,6 +36,9 @@ pub struct BenchInferArgs {
     /// Time a trained student checkpoint instead of a fresh one (with the first config's camera).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// Also time every op of the blob and print the slowest ones and the totals per kind of op.
+    #[arg(long)]
+    pub per_op: bool,
 }
 
 const ORT_BENCH: &str = include_str!("ort_bench.py");
@@ -142,6 +145,8 @@ pub fn infer(args: &BenchInferArgs) -> Result<()> {
             ms.push(t0.elapsed().as_secs_f64() * 1e3);
         }
         let fixed = stats(ms.split_off(args.steps / 10));
+        // The event input as the last step quantised it; the vector's values do not change the timing.
+        let profile_inputs = args.per_op.then(|| (scratch_q.clone(), vec![0i8; policy.vector_len()]));
 
         let onnx_path = scratch.join(format!("{}.onnx", cfg.name));
         std::fs::write(&onnx_path, evpilot_export::onnx::to_onnx(&graph, &cfg.name, Default::default())?)?;
@@ -179,6 +184,10 @@ pub fn infer(args: &BenchInferArgs) -> Result<()> {
             ort_p99,
             fixed.median_ms / ort_median
         );
+        if let Some((events_q, vector_q)) = &profile_inputs {
+            let blob = Blob::parse(&bytes).map_err(|e| anyhow::anyhow!("blob: {e:?}"))?;
+            crate::bench_ops::print_profile(&blob, &[events_q, vector_q], args.steps)?;
+        }
     }
     let _ = std::fs::remove_dir_all(&scratch);
     Ok(())

@@ -5,6 +5,7 @@ mod alloc_meter;
 mod bench;
 mod bench_events;
 mod bench_infer;
+mod bench_ops;
 mod bench_ppo;
 mod bench_render;
 mod dagger_cmd;
