@@ -3,10 +3,16 @@
 //! [`KernelError`] instead of reading or writing out of bounds.
 //!
 //! Conventions: activations `int8` with a per-tensor zero point; weights `int8` symmetric (zero point
-//! 0) per output channel; conv weights `[out_c][kh][kw][in_c / groups]`, fully-connected weights
+//! 0) per output channel; conv weights `[out_c][kh][kw][in_c / groups]` (or input-major, see
+//! [`Pointwise`] and [`Conv2d::run_in_major`]), fully-connected weights
 //! `[out][in]`; bias `int32` in the accumulator scale `s_in · s_w[c]`. Positions outside the input
 //! (padding) hold the input zero point, i.e. real 0, and contribute nothing. Fused ReLU/ReLU6 are the
 //! output clamp `[act_min, act_max]`; sigmoid, tanh and SiLU are 256-entry tables ([`apply_lut`]).
+//!
+//! On x86-64 with AVX2 (detected at run time) the convolutions and element-wise kernels take the
+//! register-blocked versions of the `*_avx2` submodules, which compute the same integers as the
+//! portable loops (tested for equality). Like those, they stage per-layer data on the stack, never
+//! on the heap: a one-group convolution on the AVX2 path needs about 130 KiB of it.
 
 use crate::quant::{Requant, to_i8};
 
