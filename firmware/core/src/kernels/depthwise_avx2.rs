@@ -53,13 +53,15 @@ pub(super) fn depthwise(
                 let x0 = ox * sw;
                 let (kx_lo, kx_hi) = (pl.saturating_sub(x0), kw.min((iw + pl).saturating_sub(x0)));
                 let mut acc = b;
-                for ky in ky_lo..ky_hi {
-                    let row = &input[((y0 + ky - pt) * iw) * c..][..iw * c];
-                    for kx in kx_lo..kx_hi {
-                        let src = &row[(x0 + kx - pl) * c + c0..][..LANES];
-                        // SAFETY: an 8-byte load of an 8-byte slice.
-                        let x = _mm256_cvtepi8_epi32(unsafe { _mm_loadl_epi64(src.as_ptr().cast()) });
-                        acc = _mm256_add_epi32(acc, _mm256_mullo_epi32(_mm256_sub_epi32(x, zp), w[ky * kw + kx]));
+                let n = kx_hi.saturating_sub(kx_lo);
+                for ky in (ky_lo..ky_hi).filter(|_| n > 0) {
+                    // The row's valid taps: `n` pixels `c` apart from the first, 8 channels each.
+                    let first = ((y0 + ky - pt) * iw + x0 + kx_lo - pl) * c + c0;
+                    let run = &input[first..first + (n - 1) * c + LANES];
+                    for (k, wt) in w[ky * kw + kx_lo..ky * kw + kx_hi].iter().enumerate() {
+                        // SAFETY: an 8-byte load at `k·c` with `k < n`, inside `run` (`(n − 1)·c + 8` long).
+                        let x = _mm256_cvtepi8_epi32(unsafe { _mm_loadl_epi64(run.as_ptr().add(k * c).cast()) });
+                        acc = _mm256_add_epi32(acc, _mm256_mullo_epi32(_mm256_sub_epi32(x, zp), *wt));
                     }
                 }
                 requantise(acc, &rq, &range, &mut out[(oy * ow + ox) * c + c0..]);
