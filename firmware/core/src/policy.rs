@@ -20,7 +20,7 @@ use crate::blob::{Blob, BlobError, Tensor};
 /// Most values the vector input may hold.
 pub const MAX_VECTOR: usize = 64;
 
-/// Event counts below this are quantised through a table built once per step.
+/// Event counts below this are quantised through a table built once per policy.
 const COUNT_TABLE: usize = 64;
 
 /// Why a policy step failed.
@@ -42,6 +42,9 @@ pub struct Policy<'a> {
     vector: Tensor,
     output: Tensor,
     scaling: ActionScaling,
+    /// The event stack's one normalisation triple `(offset, gain, clip)`, when it has one, and the
+    /// quantised values of the counts below [`COUNT_TABLE`] under it (built once, by the same function).
+    event_clip: Option<((f32, f32, f32), [i8; COUNT_TABLE])>,
 }
 
 fn quantize(t: &Tensor, x: f32) -> i8 {
@@ -50,6 +53,11 @@ fn quantize(t: &Tensor, x: f32) -> i8 {
     // Round half away from zero, then saturate.
     let r = if q >= 0.0 { (q + 0.5) as i32 } else { (q - 0.5) as i32 };
     r.saturating_add(t.zero_point).clamp(-128, 127) as i8
+}
+
+/// `quantize` of event count `c` under the shared normalisation `(offset, gain, clip)`.
+fn quantize_count(t: &Tensor, (offset, gain, clip): (f32, f32, f32), c: u16) -> i8 {
+    quantize(t, ((f32::from(c) - offset) * gain).clamp(-clip, clip))
 }
 
 impl<'a> Policy<'a> {
@@ -67,7 +75,11 @@ impl<'a> Policy<'a> {
             return Err(PolicyError::Blob(BlobError::Buffers));
         }
         blob.reset_state(arena);
-        Ok(Self { blob, arena, events, vector, output, scaling })
+        let event_clip = blob.input_norm(0).shared().map(|clip| {
+            let table: [i8; COUNT_TABLE] = core::array::from_fn(|c| quantize_count(&events, clip, c as u16));
+            (clip, table)
+        });
+        Ok(Self { blob, arena, events, vector, output, scaling, event_clip })
     }
 
     /// Starts a new sequence: every recurrent state back to zero.
@@ -97,19 +109,15 @@ impl<'a> Policy<'a> {
         if 7 + state.len() != self.vector_len() {
             return Err(PolicyError::Shape);
         }
-        let norm = self.blob.input_norm(0);
-        match norm.shared() {
-            // The event clip: one triple for the whole stack, read once.
-            Some((offset, gain, clip)) => {
-                let quantize_count =
-                    |c: u16| quantize(&self.events, ((f32::from(c) - offset) * gain).clamp(-clip, clip));
-                // Counts are small: tabulate the first few (the same function, so the same bytes).
-                let table: [i8; COUNT_TABLE] = core::array::from_fn(|c| quantize_count(c as u16));
+        match &self.event_clip {
+            // The event clip: one triple for the whole stack; small counts through the table.
+            Some((clip, table)) => {
                 for (q, &c) in events_q.iter_mut().zip(counts) {
-                    *q = table.get(usize::from(c)).copied().unwrap_or_else(|| quantize_count(c));
+                    *q = table.get(usize::from(c)).copied().unwrap_or_else(|| quantize_count(&self.events, *clip, c));
                 }
             }
             None => {
+                let norm = self.blob.input_norm(0);
                 for (i, (q, &c)) in events_q.iter_mut().zip(counts).enumerate() {
                     *q = quantize(&self.events, norm.apply(i, f32::from(c)));
                 }

@@ -10,9 +10,9 @@
 use core::mem::MaybeUninit;
 
 use core::arch::x86_64::{
-    __m128i, __m256i, _mm_cvtepi8_epi16, _mm_loadl_epi64, _mm_loadu_si128, _mm_set1_epi16, _mm_setzero_si128,
-    _mm_storeu_si128, _mm_sub_epi16, _mm_unpacklo_epi8, _mm256_add_epi32, _mm256_cvtepi8_epi16, _mm256_loadu_si256,
-    _mm256_madd_epi16, _mm256_set1_epi16, _mm256_set1_epi32, _mm256_storeu_si256, _mm256_sub_epi16,
+    __m128i, __m256i, _mm_cvtepi8_epi16, _mm_loadl_epi64, _mm_loadu_si128, _mm_setzero_si128, _mm_storeu_si128,
+    _mm_sub_epi16, _mm_unpacklo_epi8, _mm256_add_epi32, _mm256_castsi256_si128, _mm256_cvtepi8_epi16,
+    _mm256_loadu_si256, _mm256_madd_epi16, _mm256_set1_epi16, _mm256_set1_epi32, _mm256_storeu_si256, _mm256_sub_epi16,
 };
 
 use super::MAX_PATCH;
@@ -91,8 +91,10 @@ pub(super) fn pointwise_pixels<const R: usize>(
             // SAFETY: an 8-byte load of the first 8 remaining channels and a 16-byte store to the
             // 4 u32 slots that follow the full vectors (inside the row: `rest.len() ≥ 8`).
             unsafe {
-                let v =
-                    _mm_sub_epi16(_mm_cvtepi8_epi16(_mm_loadl_epi64(rest.as_ptr().cast())), _mm_set1_epi16(zp as i16));
+                let v = _mm_sub_epi16(
+                    _mm_cvtepi8_epi16(_mm_loadl_epi64(rest.as_ptr().cast())),
+                    _mm256_castsi256_si128(zp16),
+                );
                 _mm_storeu_si128(row.as_mut_ptr().cast::<__m128i>(), v);
             }
             (row, rest) = (&mut row[4..], &rest[8..]);
