@@ -69,6 +69,17 @@ impl Scenario {
     /// A training scenario: a fresh forest with δ ~ U(tree_density range), start at the centre of the
     /// left edge, command speed ~ U(speed range) with yaw ~ U(±command_yaw_range) around +x.
     pub fn sample_training(model: &EnvModel, rng: &mut ChaCha8Rng) -> Self {
+        let mut scenario = Self {
+            forest: Forest::from_trees(&model.cfg.world, Vec::new()),
+            start_pos_world_m: [0.0; 3],
+            command_world_mps: [0.0; 3],
+        };
+        scenario.resample_training(model, rng);
+        scenario
+    }
+
+    /// [`Scenario::sample_training`] in place (same draws, same scenario), reusing the forest's buffers.
+    pub fn resample_training(&mut self, model: &EnvModel, rng: &mut ChaCha8Rng) {
         let c = &model.cfg;
         let [d0, d1] = c.world.tree_density_per_m2;
         let density = if d1 > d0 { rng.random_range(d0..d1) } else { d0 };
@@ -77,8 +88,9 @@ impl Scenario {
         let yaw_max = c.task.command_yaw_range_deg.to_radians();
         let yaw = if yaw_max > 0.0 { rng.random_range(-yaw_max..yaw_max) } else { 0.0 };
         let start = model.start_position();
-        let forest = Forest::generate(&c.world, density, [start[0], start[1]], rng);
-        Self { forest, start_pos_world_m: start, command_world_mps: [speed * yaw.cos(), speed * yaw.sin(), 0.0] }
+        self.forest.regenerate(&c.world, density, [start[0], start[1]], rng);
+        self.start_pos_world_m = start;
+        self.command_world_mps = [speed * yaw.cos(), speed * yaw.sin(), 0.0];
     }
 
     /// [`Scenario::sample_training`] from its own generator seeded with `seed`.
@@ -189,13 +201,25 @@ impl EnvModel {
 
     /// Hover state at the scenario's start, yawed along the command, and a fresh [`EnvState`].
     pub fn begin(&self, scenario: Scenario) -> (QuadState<f64>, EnvState) {
-        let quad = self.quad.hover_state(scenario.start_pos_world_m, scenario.command_yaw_rad());
-        let hover = self.hover_action();
-        let n = self.cfg.sensor.n_bins;
-        let mut st =
-            EnvState { scenario, prev_action: hover, stats: EpisodeStats::default(), distance_map_m: vec![0.0; n] };
-        self.scan(&quad, quad.att_world_body.heading_xy(), &mut st);
+        let mut st = EnvState {
+            scenario,
+            prev_action: [0.0; 4],
+            stats: EpisodeStats::default(),
+            distance_map_m: vec![0.0; self.cfg.sensor.n_bins],
+        };
+        let quad = self.restart(&mut st);
         (quad, st)
+    }
+
+    /// [`EnvModel::begin`] in place for the scenario already in `st` (e.g. after
+    /// [`Scenario::resample_training`]): resets the episode state and returns the start state.
+    pub fn restart(&self, st: &mut EnvState) -> QuadState<f64> {
+        let quad = self.quad.hover_state(st.scenario.start_pos_world_m, st.scenario.command_yaw_rad());
+        st.prev_action = self.hover_action();
+        st.stats = EpisodeStats::default();
+        st.distance_map_m.resize(self.cfg.sensor.n_bins, 0.0);
+        self.scan(&quad, quad.att_world_body.heading_xy(), st);
+        quad
     }
 
     /// The normalised action of hovering (thrust = g, zero rates).

@@ -43,6 +43,20 @@ impl Forest {
     /// removed; this thinning keeps the rest a Poisson process. The same rng state gives the same forest.
     /// A density that is not finite and positive gives an empty forest.
     pub fn generate(world: &WorldConfig, density_per_m2: f64, keep_out_xy_m: [f64; 2], rng: &mut impl Rng) -> Forest {
+        let mut forest = Forest::from_trees(world, Vec::new());
+        forest.regenerate(world, density_per_m2, keep_out_xy_m, rng);
+        forest
+    }
+
+    /// [`Forest::generate`] in place: the same draws give the same forest, and the buffers of this one
+    /// are reused (an auto-reset allocates nothing once they have grown).
+    pub fn regenerate(
+        &mut self,
+        world: &WorldConfig,
+        density_per_m2: f64,
+        keep_out_xy_m: [f64; 2],
+        rng: &mut impl Rng,
+    ) {
         let [size_x_m, size_y_m] = world.size_m;
         let [r_lo_m, r_hi_m] = world.tree_radius_m;
         let mean_count = density_per_m2 * size_x_m * size_y_m;
@@ -50,7 +64,8 @@ impl Forest {
             Ok(poisson) => poisson.sample(rng) as u64,
             Err(_) => 0,
         };
-        let mut trees = Vec::with_capacity(count as usize);
+        self.trees.clear();
+        self.trees.reserve(count as usize);
         for _ in 0..count {
             let tree = Tree {
                 x_m: size_x_m * rng.random::<f64>(),
@@ -62,15 +77,25 @@ impl Forest {
             // Surface clearance ≥ keep-out radius, i.e. centre distance ≥ keep-out + tree radius.
             let reach_m = world.keep_out_radius_m + tree.radius_m;
             if dx_m * dx_m + dy_m * dy_m >= reach_m * reach_m {
-                trees.push(tree);
+                self.trees.push(tree);
             }
         }
-        Forest::from_trees(world, trees)
+        self.size_m = world.size_m;
+        self.ceiling_m = world.ceiling_m;
+        self.grid.rebuild(&self.trees, world.size_m, world.grid_cell_m);
     }
 
     /// A forest of the given trees (tests, scripted scenes), in the box of `world`; builds the grid.
     pub fn from_trees(world: &WorldConfig, trees: Vec<Tree>) -> Forest {
-        let grid = Grid::new(&trees, world.size_m, world.grid_cell_m);
+        let mut grid = Grid {
+            origin_m: [0.0; 2],
+            cells_per_m: 1.0,
+            n_cells: [1, 1],
+            cell_start: Vec::new(),
+            binned: Vec::new(),
+            max_radius_m: 0.0,
+        };
+        grid.rebuild(&trees, world.size_m, world.grid_cell_m);
         Forest { trees, size_m: world.size_m, ceiling_m: world.ceiling_m, grid }
     }
 
@@ -142,10 +167,10 @@ struct Grid {
 }
 
 impl Grid {
-    /// Grid over the box `[0, size]` extended to every tree centre, with cells of side `cell_m`
-    /// (coarsened so that there are at most [`MAX_CELLS`] cells; the whole extent if `cell_m` is not
-    /// finite and positive).
-    fn new(trees: &[Tree], size_m: [f64; 2], cell_m: f64) -> Grid {
+    /// Rebuilds the grid over the box `[0, size]` extended to every tree centre, with cells of side
+    /// `cell_m` (coarsened so that there are at most [`MAX_CELLS`] cells; the whole extent if `cell_m`
+    /// is not finite and positive), reusing its buffers.
+    fn rebuild(&mut self, trees: &[Tree], size_m: [f64; 2], cell_m: f64) {
         let mut lo_m = [0.0_f64; 2];
         let mut hi_m = [f64::max(0.0, size_m[0]), f64::max(0.0, size_m[1])];
         for t in trees {
@@ -156,30 +181,33 @@ impl Grid {
         let requested_m =
             if cell_m.is_finite() && cell_m > 0.0 { cell_m } else { extent_m[0].max(extent_m[1]).max(1.0) };
         let side_m = requested_m.max((extent_m[0] * extent_m[1] / MAX_CELLS as f64).sqrt());
-        let n_cells = extent_m.map(|e| ((e / side_m).ceil() as usize).clamp(1, MAX_CELLS));
-        let mut grid = Grid {
-            origin_m: lo_m,
-            cells_per_m: 1.0 / side_m,
-            n_cells,
-            cell_start: vec![0; n_cells[0] * n_cells[1] + 1],
-            binned: Vec::with_capacity(trees.len()),
-            max_radius_m: trees.iter().fold(0.0, |m, t| t.radius_m.max(m)),
-        };
-        // Counting sort by cell (stable): prefix sums of the per-cell counts give each cell's offset.
-        let cells: Vec<usize> = trees.iter().map(|t| grid.cell_of(t)).collect();
-        for &c in &cells {
-            grid.cell_start[c + 1] += 1;
+        self.origin_m = lo_m;
+        self.cells_per_m = 1.0 / side_m;
+        self.n_cells = extent_m.map(|e| ((e / side_m).ceil() as usize).clamp(1, MAX_CELLS));
+        self.max_radius_m = trees.iter().fold(0.0, |m, t| t.radius_m.max(m));
+        // Counting sort by cell (stable). `cell_start[c + 1]` counts cell c, the prefix sums turn the
+        // counts into each cell's end, placing decrements them back to each cell's start.
+        self.cell_start.clear();
+        self.cell_start.resize(self.n_cells[0] * self.n_cells[1] + 1, 0);
+        for t in trees {
+            let c = self.cell_of(t);
+            self.cell_start[c + 1] += 1;
         }
-        for c in 0..grid.cell_start.len() - 1 {
-            grid.cell_start[c + 1] += grid.cell_start[c];
+        for c in 1..self.cell_start.len() {
+            self.cell_start[c] += self.cell_start[c - 1];
         }
-        let mut next = grid.cell_start.clone();
-        grid.binned.resize(trees.len(), Tree { x_m: 0.0, y_m: 0.0, radius_m: 0.0 });
-        for (tree, &c) in trees.iter().zip(&cells) {
-            grid.binned[next[c]] = *tree;
-            next[c] += 1;
+        self.binned.clear();
+        self.binned.resize(trees.len(), Tree { x_m: 0.0, y_m: 0.0, radius_m: 0.0 });
+        for t in trees.iter().rev() {
+            let c = self.cell_of(t);
+            let end = &mut self.cell_start[c + 1];
+            *end -= 1;
+            self.binned[*end] = *t;
         }
-        grid
+        // Each `cell_start[c + 1]` now holds the start of cell c; shift back by one.
+        self.cell_start.copy_within(1.., 0);
+        let last = self.cell_start.len() - 1;
+        self.cell_start[last] = trees.len();
     }
 
     /// Index of the cell holding the tree's centre.

@@ -173,8 +173,10 @@ impl VecEnv {
                         StepInfo { terms: out.terms, done: out.done, episode: out.done.map(|_| slot.state.stats) };
                     if out.done.is_some() {
                         final_obs[lane * obs_dim..][..obs_dim].copy_from_slice(o);
-                        let scenario = Scenario::sample_training(model, &mut slot.rng);
-                        start_lane(model, block, lane, scenario, o);
+                        slot.state.scenario.resample_training(model, &mut slot.rng);
+                        let quad = model.restart(&mut slot.state);
+                        model.write_observation(&quad, &slot.state, o);
+                        block.quad.set_lane(lane, &quad);
                     }
                 }
             });
