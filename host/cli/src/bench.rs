@@ -11,6 +11,8 @@ use evpilot_sim::dynamics::{Ctbr, QuadState};
 use evpilot_sim::math::{F64x4, LANES, Real, Vec3};
 use evpilot_sim::{EnvModel, Scenario, VecEnv, distance_map};
 use indicatif::ProgressBar;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 use crate::pipeline::PipelineConfig;
 
@@ -134,10 +136,14 @@ pub fn sim(args: &BenchSimArgs) -> Result<()> {
         sink += bins[0];
     }
     let sweep_per_scan_s = t0.elapsed().as_secs_f64() / sweep_envs as f64;
+    // As the envs reset: a new seeded scenario regenerated in place.
     let n_resets = 64;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut scenario = Scenario::sample_training(&model, &mut rng);
     let t0 = Instant::now();
-    for seed in 0..n_resets {
-        sink += Scenario::training_from_seed(&model, seed).forest.trees().len() as f64;
+    for _ in 0..n_resets {
+        scenario.resample_training(&model, &mut rng);
+        sink += scenario.forest.trees().len() as f64;
     }
     let reset_s = t0.elapsed().as_secs_f64() / n_resets as f64;
     std::hint::black_box(sink);
