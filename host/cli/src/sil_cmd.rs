@@ -76,6 +76,13 @@ pub struct SilArgs {
     /// with USE_GPS) or `ned` (metres from the start).
     #[arg(long, default_value = "geodetic", value_parser = ["geodetic", "ned"])]
     pub sitl_position: String,
+    /// Forest seeds to fly instead of the paper's 20 test forests (comma-separated), e.g. to compare
+    /// the blob with the float student on more forests than the test set has.
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Vec<u64>,
+    /// Tree densities for `--seeds`, trees/m² (comma-separated; default 0.04,0.05).
+    #[arg(long, value_delimiter = ',')]
+    pub density: Vec<f64>,
 }
 
 /// Per-step latency of the blob's policy step in the loop, ms.
@@ -153,8 +160,13 @@ fn learn_error(e: HilError) -> LearnError {
 }
 
 /// Flies the blob at `blob_path` and the float student at `checkpoint` through the in-process loop on
-/// the 20 test forests; plots and trajectories into `out/fixed/` and `out/float/`.
-pub fn sil(cfg: &PipelineConfig, blob_path: &Path, checkpoint: &Path, out: &Path) -> Result<SilSummary> {
+/// `cases` (the stage: the 20 test forests); plots and trajectories into `out/fixed/` and `out/float/`.
+pub fn sil(
+    cfg: &PipelineConfig,
+    (blob_path, checkpoint): (&Path, &Path),
+    cases: &[eval::EvalCase],
+    out: &Path,
+) -> Result<SilSummary> {
     let bytes = std::fs::read(blob_path).with_context(|| format!("reading {}", blob_path.display()))?;
     let blob = Blob::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: not a valid blob ({e:?})", blob_path.display()))?;
     let ckpt = std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
@@ -169,7 +181,6 @@ pub fn sil(cfg: &PipelineConfig, blob_path: &Path, checkpoint: &Path, out: &Path
     }
     let model = EnvModel::new(cfg.sim.clone())?;
     let vector_obs = EventPilot::load(checkpoint)?.student().vector_obs_indices();
-    let cases = eval::paper_cases();
     let latencies = Mutex::new(Vec::new());
 
     let bar = progress_bar(cases.len(), "sil: blob via MSP {bar:30} {pos}/{len} forests [{elapsed}]");
@@ -187,7 +198,7 @@ pub fn sil(cfg: &PipelineConfig, blob_path: &Path, checkpoint: &Path, out: &Path
         Ok((run.samples, run.stats))
     };
     let label = "Approx IL student, int8 blob via MSP + simulated FC";
-    let fixed = eval::evaluate_with(&model, label, &cases, &fly_fixed, Some(&out.join("fixed")), &|| bar.inc(1))?;
+    let fixed = eval::evaluate_with(&model, label, cases, &fly_fixed, Some(&out.join("fixed")), &|| bar.inc(1))?;
     bar.finish_and_clear();
     let fixed_wall_s = t0.elapsed().as_secs_f64();
     fixed.write(&out.join("fixed"))?;
@@ -201,7 +212,7 @@ pub fn sil(cfg: &PipelineConfig, blob_path: &Path, checkpoint: &Path, out: &Path
         Ok((run.samples, run.stats))
     };
     let label = "Approx IL student, float via MSP + simulated FC";
-    let float = eval::evaluate_with(&model, label, &cases, &fly_float, Some(&out.join("float")), &|| bar.inc(1))?;
+    let float = eval::evaluate_with(&model, label, cases, &fly_float, Some(&out.join("float")), &|| bar.inc(1))?;
     bar.finish_and_clear();
     let float_wall_s = t0.elapsed().as_secs_f64();
     float.write(&out.join("float"))?;
@@ -229,7 +240,8 @@ pub fn sil_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool) -> Result<Si
     let export: crate::export_cmd::ExportReport = Stage::new(run_dir, "export", &hash)
         .finished_summary()?
         .context("the export stage has not run (evpilot run runs it before sil)")?;
-    let summary = sil(cfg, &run_dir.join("export").join("model.evb"), Path::new(&export.checkpoint), &stage.dir)?;
+    let blob = run_dir.join("export").join("model.evb");
+    let summary = sil(cfg, (&blob, Path::new(&export.checkpoint)), &eval::paper_cases(), &stage.dir)?;
     stage.finish(&summary)?;
     Ok(summary)
 }
@@ -269,11 +281,11 @@ pub struct ProcessSummary {
 }
 
 /// Flies the blob at `blob_path` with the companion binary `companion` in the process-level loop on
-/// the 20 test forests, one at a time; reports, plots and flight logs into `out`.
+/// `cases`, one at a time; reports, plots and flight logs into `out`.
 pub fn sil_process(
     cfg: &PipelineConfig,
-    blob_path: &Path,
-    checkpoint: &Path,
+    (blob_path, checkpoint): (&Path, &Path),
+    cases: &[eval::EvalCase],
     companion: &Path,
     (real_time, protocol): (bool, FcProtocol),
     out: &Path,
@@ -281,7 +293,6 @@ pub fn sil_process(
     let model = EnvModel::new(cfg.sim.clone())?;
     let state = EventPilot::load(checkpoint)?.student().cfg.state;
     let state_inputs = serde_json::to_value(state)?.as_str().unwrap_or_default().to_owned();
-    let cases = eval::paper_cases();
     let flights = Mutex::new(Vec::new());
     let bar = progress_bar(cases.len(), "sil: companion process {bar:30} {pos}/{len} forests [{elapsed}]");
     let fly = |case: &eval::EvalCase, scenario| {
@@ -305,7 +316,7 @@ pub fn sil_process(
     };
     // One flight at a time: each holds the control rate against the wall clock.
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-    let fixed = pool.install(|| eval::evaluate_with(&model, label, &cases, &fly, Some(out), &|| bar.inc(1)))?;
+    let fixed = pool.install(|| eval::evaluate_with(&model, label, cases, &fly, Some(out), &|| bar.inc(1)))?;
     bar.finish_and_clear();
     fixed.write(out)?;
     let flights = flights.into_inner().unwrap_or_default();
@@ -352,12 +363,13 @@ pub enum SitlFcSource {
 }
 
 /// Flies the blob at `blob_path` and the float student at `checkpoint` it came from through the
-/// Betaflight SITL protocol on the 20 test forests, one flight at a time: the policy in-process, its
+/// Betaflight SITL protocol on `cases`, one flight at a time: the policy in-process, its
 /// commands as RC packets, the FC's motor packets driving the rotors; reports and plots into
 /// `out/fixed/` and `out/float/`.
 pub fn sil_sitl(
     cfg: &PipelineConfig,
     (blob_path, checkpoint): (&Path, &Path),
+    cases: &[eval::EvalCase],
     source: &SitlFcSource,
     bridge_cfg: BridgeConfig,
     out: &Path,
@@ -366,7 +378,6 @@ pub fn sil_sitl(
     let blob = Blob::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: not a valid blob ({e:?})", blob_path.display()))?;
     let model = EnvModel::new(cfg.sim.clone())?;
     let vector_obs = EventPilot::load(checkpoint)?.student().vector_obs_indices();
-    let cases = eval::paper_cases();
     let betaflight = match source {
         SitlFcSource::Betaflight(addrs) => {
             let b = SitlBridge::bind(&model, *addrs, bridge_cfg).map_err(learn_error)?;
@@ -419,7 +430,7 @@ pub fn sil_sitl(
         let bar =
             progress_bar(cases.len(), &format!("sil: {what} {via} {{bar:30}} {{pos}}/{{len}} forests [{{elapsed}}]"));
         let report =
-            pool.install(|| eval::evaluate_with(&model, &label, &cases, fly, Some(&out.join(dir)), &|| bar.inc(1)))?;
+            pool.install(|| eval::evaluate_with(&model, &label, cases, fly, Some(&out.join(dir)), &|| bar.inc(1)))?;
         bar.finish_and_clear();
         report.write(&out.join(dir))?;
         reports.push(report);
@@ -448,6 +459,7 @@ pub fn run(args: &SilArgs) -> Result<()> {
         None => crate::export_cmd::default_checkpoint(&run_dir)?,
     };
     let out = args.out.clone().unwrap_or_else(|| run_dir.join("sil-cli"));
+    let cases = crate::teacher_cmd::eval_cases(&args.seeds, &args.density)?;
     if matches!(args.fc.as_str(), "betaflight-sitl" | "sitl-sim") {
         if args.process {
             bail!(
@@ -475,7 +487,7 @@ pub fn run(args: &SilArgs) -> Result<()> {
             })
         };
         let out = out.join(&args.fc);
-        let s = sil_sitl(&cfg, (&blob, &checkpoint), &source, bridge_cfg, &out)?;
+        let s = sil_sitl(&cfg, (&blob, &checkpoint), &cases, &source, bridge_cfg, &out)?;
         write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
         for r in [&s.fixed, &s.float] {
             print!("{}:\n{}", r.policy, crate::teacher_cmd::summary_lines(r));
@@ -498,7 +510,7 @@ pub fn run(args: &SilArgs) -> Result<()> {
         let (protocol, dir) =
             if args.fc == "mavlink" { (FcProtocol::Mavlink, "process-mavlink") } else { (FcProtocol::Msp, "process") };
         let out = out.join(dir);
-        let s = sil_process(&cfg, &blob, &checkpoint, &companion, (!args.no_real_time, protocol), &out)?;
+        let s = sil_process(&cfg, (&blob, &checkpoint), &cases, &companion, (!args.no_real_time, protocol), &out)?;
         write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
         print!("{}:\n{}", s.fixed.policy, crate::teacher_cmd::summary_lines(&s.fixed));
         println!(
@@ -512,7 +524,7 @@ pub fn run(args: &SilArgs) -> Result<()> {
         println!("flight logs: {}/flights/forest-*/flight.evlog (evpilot log plot FILE)", out.display());
         return Ok(());
     }
-    let summary = sil(&cfg, &blob, &checkpoint, &out)?;
+    let summary = sil(&cfg, (&blob, &checkpoint), &cases, &out)?;
     write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
     print!("{}", summary_text(&summary));
     println!("plots and trajectories: {}/fixed/, {}/float/", out.display(), out.display());

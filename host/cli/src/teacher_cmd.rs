@@ -102,6 +102,23 @@ pub struct EvalArgs {
     pub out: Option<PathBuf>,
 }
 
+/// The forests of `--seeds` and `--density` (each seed at each density, 0.04 and 0.05 by default), or
+/// the paper's 20 test forests without `--seeds`.
+pub fn eval_cases(seeds: &[u64], density: &[f64]) -> Result<Vec<EvalCase>> {
+    if !density.is_empty() && seeds.is_empty() {
+        anyhow::bail!("--density needs --seeds (the paper's test forests have fixed densities)");
+    }
+    if let Some(d) = density.iter().find(|d| !(d.is_finite() && **d >= 0.0 && **d <= 1.0)) {
+        anyhow::bail!("--density {d}: must be in [0, 1] trees/m²");
+    }
+    Ok(if seeds.is_empty() {
+        eval::paper_cases()
+    } else {
+        let d = if density.is_empty() { vec![0.04, 0.05] } else { density.to_vec() };
+        eval::custom_cases(seeds, &d)
+    })
+}
+
 /// Runs `evpilot eval`.
 pub fn eval_cmd(args: &EvalArgs) -> Result<()> {
     let sim = match &args.config {
@@ -109,18 +126,7 @@ pub fn eval_cmd(args: &EvalArgs) -> Result<()> {
         None => evpilot_sim::SimConfig::default(),
     };
     let model = EnvModel::new(sim)?;
-    if !args.density.is_empty() && args.seeds.is_empty() {
-        anyhow::bail!("--density needs --seeds (the paper's test forests have fixed densities)");
-    }
-    if let Some(d) = args.density.iter().find(|d| !(d.is_finite() && **d >= 0.0 && **d <= 1.0)) {
-        anyhow::bail!("--density {d}: must be in [0, 1] trees/m²");
-    }
-    let cases = if args.seeds.is_empty() {
-        eval::paper_cases()
-    } else {
-        let d = if args.density.is_empty() { vec![0.04, 0.05] } else { args.density.clone() };
-        eval::custom_cases(&args.seeds, &d)
-    };
+    let cases = eval_cases(&args.seeds, &args.density)?;
     let out = match &args.out {
         Some(o) => o.clone(),
         None => args.policy.parent().unwrap_or(Path::new(".")).join("eval"),
@@ -176,4 +182,21 @@ pub fn summary_lines(r: &eval::EvalReport) -> String {
             )
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eval_cases_fly_each_seed_at_each_density_or_the_test_forests() {
+        assert_eq!(eval_cases(&[], &[]).unwrap().len(), 20);
+        let cases = eval_cases(&[7, 9], &[]).unwrap();
+        let mut pairs: Vec<(u64, f64)> = cases.iter().map(|c| (c.seed, c.density_per_m2)).collect();
+        pairs.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        assert_eq!(pairs, [(7, 0.04), (7, 0.05), (9, 0.04), (9, 0.05)]);
+        assert_eq!(eval_cases(&[7], &[0.1]).unwrap().len(), 1);
+        assert!(eval_cases(&[], &[0.04]).unwrap_err().to_string().contains("--density needs --seeds"));
+        assert!(eval_cases(&[7], &[1.5]).unwrap_err().to_string().contains("--density 1.5"));
+    }
 }
