@@ -117,9 +117,10 @@ impl VecEnv {
         let obs_dim = self.model.obs_dim();
         for (b, block) in self.blocks.iter_mut().enumerate() {
             for lane in 0..block.slots.len() {
-                let scenario = Scenario::sample_training(&self.model, &mut block.slots[lane].rng);
+                let slot = &mut block.slots[lane];
+                slot.state.scenario.resample_training(&self.model, &mut slot.rng);
                 let o = &mut self.obs[(b * LANES + lane) * obs_dim..][..obs_dim];
-                start_lane(&self.model, block, lane, scenario, o);
+                restart_lane(&self.model, block, lane, o);
             }
         }
         self.observations()
@@ -129,7 +130,9 @@ impl VecEnv {
     pub fn start_scenario(&mut self, env: usize, scenario: Scenario) -> &[f32] {
         let obs_dim = self.model.obs_dim();
         let o = &mut self.obs[env * obs_dim..][..obs_dim];
-        start_lane(&self.model, &mut self.blocks[env / LANES], env % LANES, scenario, o);
+        let block = &mut self.blocks[env / LANES];
+        block.slots[env % LANES].state.scenario = scenario;
+        restart_lane(&self.model, block, env % LANES, o);
         o
     }
 
@@ -174,9 +177,7 @@ impl VecEnv {
                     if out.done.is_some() {
                         final_obs[lane * obs_dim..][..obs_dim].copy_from_slice(o);
                         slot.state.scenario.resample_training(model, &mut slot.rng);
-                        let quad = model.restart(&mut slot.state);
-                        model.write_observation(&quad, &slot.state, o);
-                        block.quad.set_lane(lane, &quad);
+                        restart_lane(model, block, lane, o);
                     }
                 }
             });
@@ -212,12 +213,13 @@ impl VecEnv {
     }
 }
 
-/// Starts `scenario` in `lane` of `block`: quadrotor state, episode state and first observation.
-fn start_lane(model: &EnvModel, block: &mut Block, lane: usize, scenario: Scenario, obs_out: &mut [f32]) {
-    let (quad, state) = model.begin(scenario);
-    model.write_observation(&quad, &state, obs_out);
+/// Starts the episode of the scenario in `lane`'s slot of `block`: quadrotor state, episode state and
+/// first observation.
+fn restart_lane(model: &EnvModel, block: &mut Block, lane: usize, obs_out: &mut [f32]) {
+    let state = &mut block.slots[lane].state;
+    let quad = model.restart(state);
+    model.write_observation(&quad, state, obs_out);
     block.quad.set_lane(lane, &quad);
-    block.slots[lane].state = state;
 }
 
 fn lanes_of(cmd: impl Fn(usize) -> Ctbr<f64>) -> Ctbr<F64x4> {
