@@ -87,14 +87,7 @@ impl Forest {
 
     /// A forest of the given trees (tests, scripted scenes), in the box of `world`; builds the grid.
     pub fn from_trees(world: &WorldConfig, trees: Vec<Tree>) -> Forest {
-        let mut grid = Grid {
-            origin_m: [0.0; 2],
-            cells_per_m: 1.0,
-            n_cells: [1, 1],
-            cell_start: Vec::new(),
-            binned: Vec::new(),
-            max_radius_m: 0.0,
-        };
+        let mut grid = Grid::default();
         grid.rebuild(&trees, world.size_m, world.grid_cell_m);
         Forest { trees, size_m: world.size_m, ceiling_m: world.ceiling_m, grid }
     }
@@ -156,7 +149,7 @@ impl Forest {
 
 /// Uniform grid in CSR layout: the trees of cell `c = iy · nx + ix` are
 /// `binned[cell_start[c]..cell_start[c + 1]]`, copies of the trees stored contiguously by cell.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 struct Grid {
     origin_m: [f64; 2],
     cells_per_m: f64,
