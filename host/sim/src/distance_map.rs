@@ -176,7 +176,10 @@ impl DistanceSensor {
         // without data-dependent branches (`&`, `|` do not short-circuit); pass 2 lowers the bins.
         let mut batch = [Candidate::default(); BATCH];
         let mut len = 0;
-        let (min_xy_m, max_xy_m) = self.fov_box(x_m, y_m, cos_h, sin_h);
+        // A kept tree's centre lies within one radius of a field-of-view point at most `max_range_m`
+        // + its radius from the sensor: in the box of that larger sector, grown by the grid.
+        let sector_m = max_range_m + forest.max_tree_radius_m();
+        let (min_xy_m, max_xy_m) = self.fov_box(x_m, y_m, cos_h, sin_h, sector_m);
         forest.for_each_tree_in_box(min_xy_m, max_xy_m, |tree: &Tree| {
             // Tree centre in the heading frame: c[0] forward, c[1] to the left.
             let (dx_m, dy_m) = (tree.x_m - x_m, tree.y_m - y_m);
@@ -201,13 +204,11 @@ impl DistanceSensor {
         Ok(obstacles)
     }
 
-    /// Axis-aligned bounding box (world, m) of the field-of-view sector of radius `max_range_m` at
+    /// Axis-aligned bounding box (world, m) of the field-of-view sector of radius `range_m` at
     /// `(x_m, y_m)`: its apex, the two edge endpoints and the axis-extreme points inside the sector.
-    /// Every tree whose surface reaches the sector within range meets this box.
-    fn fov_box(&self, x_m: f64, y_m: f64, cos_h: f64, sin_h: f64) -> ([f64; 2], [f64; 2]) {
+    fn fov_box(&self, x_m: f64, y_m: f64, cos_h: f64, sin_h: f64, range_m: f64) -> ([f64; 2], [f64; 2]) {
         let world = |e: [f64; 2]| [e[0] * cos_h - e[1] * sin_h, e[0] * sin_h + e[1] * cos_h];
         let (l, r) = (world(self.edges[0]), world(self.edges[self.n_bins]));
-        let range_m = self.max_range_m;
         // Whether the world axis directions +x, −x, +y, −y lie in the field of view.
         let axis_in = |cross_r: f64, cross_l: f64| in_cone(cross_r, cross_l, self.fov_convex);
         let extreme = |inside: bool, edge_max: f64| if inside { range_m } else { edge_max.max(0.0) };
@@ -447,6 +448,28 @@ mod tests {
         // Just inside range: visible.
         let (bins, obstacles) = scan_vec(&tree_at(2.0, 10.4, 0.0, 0.5), &cfg, 50.0, 50.0, 2.0);
         assert!((bins[4] - 9.9).abs() < 1e-9 && obstacles.count == 1);
+    }
+
+    #[test]
+    fn tree_touching_an_edge_ray_beyond_range_counts_at_every_heading() {
+        // Centre 10.4 m away, 0.45 m outside the left edge ray: surface 9.9 m away and the angular
+        // extent crosses the edge, so it counts (the definition), though the edge ray meets it only
+        // beyond the range (bins stay at 10 m) and its disc misses the field-of-view sector.
+        let cfg = SensorConfig::default();
+        let half_fov_deg = 0.5 * cfg.n_bins as f64 * cfg.bin_width_deg;
+        let outside_deg = (0.45_f64 / 10.4).asin().to_degrees();
+        let world = WorldConfig { grid_cell_m: 0.5, ..world(100.0) };
+        for step in 0..360 {
+            let heading = (step as f64).to_radians();
+            let phi = heading + (half_fov_deg + outside_deg).to_radians();
+            let tree = Tree { x_m: 50.0 + 10.4 * phi.cos(), y_m: 50.0 + 10.4 * phi.sin(), radius_m: 0.5 };
+            let forest = Forest::from_trees(&world, vec![tree]);
+            let (bins, obstacles) = scan_vec(&forest, &cfg, 50.0, 50.0, heading);
+            assert!(bins.iter().all(|&b| b == 10.0), "heading {step}°: {bins:?}");
+            let brute = brute_obstacles(&forest, &cfg, 50.0, 50.0, heading);
+            assert_eq!((obstacles.count, brute.count), (1, 1), "heading {step}°");
+            assert!((obstacles.proximity_sum - brute.proximity_sum).abs() < 1e-12, "heading {step}°");
+        }
     }
 
     #[test]

@@ -107,6 +107,11 @@ impl Forest {
         self.ceiling_m
     }
 
+    /// Radius of the largest tree, m (0 for an empty forest).
+    pub fn max_tree_radius_m(&self) -> f64 {
+        self.grid.max_radius_m
+    }
+
     /// Calls `f` once for every tree whose surface may lie within `range_m` of `(x_m, y_m)`: all trees
     /// of the grid cells that overlap the square around the disc of radius `range_m` + largest tree
     /// radius. The set is a superset of the exact one; callers filter exactly.
