@@ -1,5 +1,5 @@
 //! The DAgger baselines with online event rendering (the paper's "DAgger" and "BC+DAgger"): the same
-//! online budget and adaptive sampling as the approximate-IL stage (`[online]`), but the acting
+//! online budget, lead-ins and adaptive sampling as the approximate-IL stage (`[online]`), but the acting
 //! student is the event student itself, so every visited step is rendered by an event camera per
 //! environment, and the aggregated data (event stacks, observations, teacher labels) trains the whole
 //! event student — F_S and A — with behaviour cloning over burn-in + truncated-BPTT windows (the
@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use evpilot_sim::dynamics::QuadState;
 use evpilot_sim::events::camera_rig::EventCamera;
-use evpilot_sim::{Env, EnvModel, Scenario};
+use evpilot_sim::{Env, EnvModel};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -84,8 +84,15 @@ struct Lane {
 }
 
 impl Lane {
-    fn new(model: &EnvModel, rng: &mut ChaCha8Rng, empty: &EventSequences) -> Result<Self, LearnError> {
-        let env = Env::new(model.clone(), Scenario::sample_training(model, rng));
+    /// A fresh episode after its teacher-flown lead-in ([`crate::lead_in`]), the camera starting there.
+    fn new(
+        model: &EnvModel,
+        teacher: &mut TeacherPolicy,
+        lead_in_max_steps: usize,
+        rng: &mut ChaCha8Rng,
+        empty: &EventSequences,
+    ) -> Result<Self, LearnError> {
+        let env = crate::lead_in::start_episode(model, teacher, lead_in_max_steps, rng)?;
         let cam = EventCamera::new(
             &model.cfg.camera,
             model.quad.control_dt_s,
@@ -211,8 +218,10 @@ pub fn train(
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(round as u64);
         let share = online.sampling.share(ema);
-        let mut lanes =
-            (0..online.n_envs).map(|_| Lane::new(model, &mut rng, &empty)).collect::<Result<Vec<_>, _>>()?;
+        let lead_in = online.lead_in_max_steps;
+        let mut lanes = (0..online.n_envs)
+            .map(|_| Lane::new(model, &mut teacher, lead_in, &mut rng, &empty))
+            .collect::<Result<Vec<_>, _>>()?;
         let mut state = student.nets.encoder.initial_state();
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
         let mut substeps: Vec<QuadState<f64>> = Vec::new();
@@ -251,7 +260,7 @@ pub fn train(
                     crashes += usize::from(stats.done.is_some_and(evpilot_sim::DoneReason::is_crash));
                     let ep = std::mem::replace(&mut lane.rows, empty.clone());
                     aggregate(&mut buffer, ep, cfg.buffer_rows);
-                    *lane = Lane::new(model, &mut rng, &empty)?;
+                    *lane = Lane::new(model, &mut teacher, lead_in, &mut rng, &empty)?;
                 } else {
                     lane.cam.step(&before, &substeps, &mut lane.counts)?;
                     lane.starts_episode = false;
@@ -356,6 +365,7 @@ mod tests {
             rounds: 2,
             n_envs: 2,
             rollout_steps: 8,
+            lead_in_max_steps: 5,
             updates_per_round: 2,
             lr: Schedule::Constant { lr: 1e-2 },
             sampling: Sampling { share_min: 0.5, ..Sampling::default() },

@@ -13,6 +13,7 @@ pub mod dataset;
 pub mod error;
 pub mod eval;
 pub mod event_pilot;
+pub mod lead_in;
 #[cfg(feature = "hdf5")]
 pub mod m3ed;
 pub mod mlp;

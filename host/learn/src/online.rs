@@ -2,7 +2,10 @@
 //! the state-only simulator, where the approximate student F̂_S + A stands in for the event student,
 //! so no event is ever rendered (this module does not touch the renderer or the event camera).
 //!
-//! Each round flies `n_envs` fresh episodes for `rollout_steps` steps. Teacher and approximate student
+//! Each round flies `n_envs` fresh episodes for `rollout_steps` steps, each after a teacher-flown
+//! lead-in of up to `lead_in_max_steps` steps ([`crate::lead_in`]), so that short rollouts visit every
+//! part of an episode; an episode that ends mid-round is followed by a new one, with its own lead-in.
+//! Teacher and approximate student
 //! see the same observation; the teacher labels every visited state, and the executed action is the
 //! student's with probability `share`, else the teacher's, drawn per env and step. **Adaptive
 //! sampling rule:** `share = clamp(1 − d̄ / d_ref, share_min, share_max)`, where `d̄` is an
@@ -23,7 +26,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use evpilot_sim::{EnvModel, VecEnv};
+use evpilot_sim::EnvModel;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -105,6 +108,8 @@ pub struct OnlineConfig {
     pub n_envs: usize,
     /// Steps per environment and round.
     pub rollout_steps: usize,
+    /// Longest teacher-flown lead-in before an episode's rollout steps, steps (0: none).
+    pub lead_in_max_steps: usize,
     /// Adam steps after each rollout.
     pub updates_per_round: usize,
     /// Online rows per update.
@@ -131,6 +136,7 @@ impl Default for OnlineConfig {
             rounds: 100,
             n_envs: 100,
             rollout_steps: 250,
+            lead_in_max_steps: 0,
             updates_per_round: 100,
             batch_size: 512,
             lr: Schedule::Constant { lr: 3e-4 },
@@ -420,30 +426,30 @@ pub fn train(
         rng.set_stream(round as u64);
         let share = cfg.sampling.share(ema);
         // Rollout: fresh episodes every round, drawn from (seed, round).
-        let mut env = VecEnv::new(model.clone(), cfg.n_envs, rng.random());
+        let lead_in = cfg.lead_in_max_steps;
+        let mut envs = (0..cfg.n_envs)
+            .map(|_| crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng))
+            .collect::<Result<Vec<_>, _>>()?;
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
-        let mut actions = vec![0.0f32; cfg.n_envs * 4];
         for _ in 0..cfg.rollout_steps {
-            let obs = env.observations().to_vec();
+            let obs: Vec<f32> = envs.iter().flat_map(|e| e.observation().iter().copied()).collect();
             let student_actions = tch::no_grad(|| {
                 let o = student.obs_tensor(obs.clone());
                 crate::mlp::tensor_to_vec(&nets.decoder.forward(&nets.approx.forward(&o), &o))
             });
-            for e in 0..cfg.n_envs {
+            for (e, env) in envs.iter_mut().enumerate() {
                 let row = &obs[e * obs_dim..(e + 1) * obs_dim];
                 let a_t = teacher.action(row);
-                let a_s = &student_actions[e * 4..(e + 1) * 4];
-                diff_sum += a_t.iter().zip(a_s).map(|(t, s)| f64::from(t - s).powi(2)).sum::<f64>() / 4.0;
+                let a_s: [f32; 4] = core::array::from_fn(|k| student_actions[e * 4 + k]);
+                diff_sum += a_t.iter().zip(&a_s).map(|(t, s)| f64::from(t - s).powi(2)).sum::<f64>() / 4.0;
                 buffer.push(row, &a_t);
-                let executed: &[f32] = if rng.random_bool(share) { a_s } else { &a_t };
-                actions[e * 4..(e + 1) * 4].copy_from_slice(executed);
-            }
-            let out = env.step(&actions)?;
-            for info in out.infos {
-                if let Some(ep) = info.episode {
+                let executed = if rng.random_bool(share) { a_s } else { a_t };
+                if env.step(executed)?.done.is_some() {
+                    let stats = env.state().stats;
                     finished += 1;
-                    successes += usize::from(ep.success(model.cfg.task.success_distance_m));
-                    crashes += usize::from(ep.done.is_some_and(evpilot_sim::DoneReason::is_crash));
+                    successes += usize::from(stats.success(model.cfg.task.success_distance_m));
+                    crashes += usize::from(stats.done.is_some_and(evpilot_sim::DoneReason::is_crash));
+                    *env = crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng)?;
                 }
             }
         }
@@ -584,7 +590,7 @@ mod tests {
             ..StudentConfig::default()
         };
         let shapes = StudentShapes { events_hwc: [12, 16, 2], obs_dim: 33, band_len: 24, distance_bins: 10 };
-        let mut env = VecEnv::new(model.clone(), 4, 3);
+        let mut env = evpilot_sim::VecEnv::new(model.clone(), 4, 3);
         let mut set = AlignSet::default();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         for _ in 0..10 {
@@ -609,6 +615,7 @@ mod tests {
             rounds,
             n_envs: 4,
             rollout_steps: 10,
+            lead_in_max_steps: 20,
             updates_per_round: 5,
             batch_size: 16,
             align_batch: 16,
