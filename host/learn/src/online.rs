@@ -5,13 +5,12 @@
 //! Each round flies `n_envs` fresh episodes for `rollout_steps` steps, each after a teacher-flown
 //! lead-in of up to `lead_in_max_steps` steps ([`crate::lead_in`]), so that short rollouts visit every
 //! part of an episode; an episode that ends mid-round is followed by a new one, with its own lead-in.
-//! Teacher and approximate student
-//! see the same observation; the teacher labels every visited state, and the executed action is the
-//! student's with probability `share`, else the teacher's, drawn per env and step. **Adaptive
-//! sampling rule:** `share = clamp(1 − d̄ / d_ref, share_min, share_max)`, where `d̄` is an
-//! exponential moving average (weight `ema` on the newest round) of the mean squared teacher–student
-//! action difference over the visited states; the first round uses `share_min`. As the student
-//! improves, `d̄` falls and its share grows.
+//! Teacher and approximate student see the same observation; the teacher labels every visited state,
+//! and the executed action is the student's with probability `share`, else the teacher's, drawn per
+//! env and step. **Adaptive sampling rule:** `share = clamp(1 − d̄ / d_ref, share_min, share_max)`,
+//! where `d̄` is an exponential moving average (weight `ema` on the newest round) of the mean squared
+//! teacher–student action difference over the visited states; the first round uses `share_min`. As
+//! the student improves, `d̄` falls and its share grows.
 //!
 //! After each rollout, `updates_per_round` Adam steps train the selected part of the shared decoder A
 //! (`trainable`, the paper's Table 2) on batches of the aggregated online data through the frozen
