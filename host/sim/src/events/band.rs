@@ -5,7 +5,10 @@
 //! are dropped, and an event is triggered for each band crossed except the first one after a reversal
 //! of direction (the paper's "second difference is zero" rule, generalised to several crossings per
 //! frame): `events = |Δb| − [sign(Δb) ≠ sign of the previous non-zero Δb]`, with an initial previous
-//! sign of +1. This equals ESIM's reference-level rule exactly on continuous inputs.
+//! sign of +1. This equals ESIM's reference-level rule exactly on continuous inputs. The kernel
+//! counts it from the reference level this implies (`m = b` after a rise, `b + 1` after a fall):
+//! `⌊x⌋ − m` ON or `m − ⌈x⌉` OFF events when positive, `x = (L − L₀)/C`, so that a frame landing
+//! exactly on a level crosses it either way, as in ESIM.
 //!
 //! Unlike the paper's batch version, each pixel's band and last crossing direction persist across
 //! calls, so consecutive windows give exactly what one long simulation gives. Counts go straight into

@@ -30,8 +30,11 @@ impl RowContrast for &[f32] {
     }
 }
 
-/// `out[i] = ⌊(log[i] − origin[i]) / contrast(i)⌋`, compiled for AVX2 when the CPU has it (the same
-/// IEEE operations, so the same bands either way).
+/// `out[i] = 2⌊x⌋ + [x ∉ ℤ]` for `x = (log[i] − origin[i]) / contrast(i)`: the band and whether `x`
+/// lies strictly inside it, so that [`crossings_of_row`] has `⌈x⌉` too (a level reached exactly is
+/// crossed, rising or falling, as in ESIM); bands beyond ±2³⁰ thresholds do not occur for finite log
+/// intensities. Compiled for AVX2 when the CPU has it (the same IEEE operations, so the same bands
+/// either way).
 pub(super) fn bands_of_row<C: RowContrast>(log: &[f32], origin: &[f32], contrast: C, out: &mut [i32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
@@ -53,7 +56,9 @@ fn bands_of_row_generic<C: RowContrast>(log: &[f32], origin: &[f32], contrast: C
     let n = out.len().min(log.len()).min(origin.len());
     let (out, log, origin) = (&mut out[..n], &log[..n], &origin[..n]);
     for i in 0..n {
-        out[i] = floor_i32((f64::from(log[i]) - f64::from(origin[i])) / f64::from(contrast.at(i)));
+        let x = (f64::from(log[i]) - f64::from(origin[i])) / f64::from(contrast.at(i));
+        let band = floor_i32(x);
+        out[i] = band.wrapping_mul(2) | i32::from(x != f64::from(band));
     }
 }
 
@@ -87,15 +92,18 @@ impl BandCell for i32 {
     }
 }
 
-/// Whether every band of `row` fits an `i16`.
+/// Whether every band that [`crossings_of_row`] can store from `row` (the output of
+/// [`bands_of_row`]: `⌊x⌋` or `⌈x⌉ − 1`) fits an `i16`.
 pub(super) fn fits_i16(row: &[i32]) -> bool {
-    let (lo, hi) = row.iter().fold((0, 0), |(lo, hi): (i32, i32), &b| (lo.min(b), hi.max(b)));
-    lo >= i32::from(i16::MIN) && hi <= i32::from(i16::MAX)
+    let (lo, hi) = row.iter().fold((0, 0), |(lo, hi): (i32, i32), &b| (lo.min(b >> 1), hi.max(b >> 1)));
+    lo > i32::from(i16::MIN) && hi <= i32::from(i16::MAX)
 }
 
-/// Events per pixel of one row from its new bands: `|Δb| − [direction reversed]` ON or OFF, and the
-/// updated bands and directions (`rising`: 1 up, 0 down). Branch-free so it runs in lanes, compiled
-/// for AVX2 when the CPU has it.
+/// Events per pixel of one row from its new bands (`new`: [`bands_of_row`]'s output) and the updated
+/// bands and directions (`rising`: 1 up, 0 down). A pixel's reference level is `m = band` after a
+/// rise and `band + 1` after a fall; a frame at `x` fires `max(0, ⌊x⌋ − m)` ON or `max(0, m − ⌈x⌉)` OFF
+/// events — ESIM's crossings, a level reached exactly included — and moves the band only when it
+/// fires. Branch-free so it runs in lanes, compiled for AVX2 when the CPU has it.
 pub(super) fn crossings_of_row<B: BandCell>(
     new: &[i32],
     band: &mut [B],
@@ -129,15 +137,17 @@ fn crossings_of_row_generic<B: BandCell>(
     let n = new.len().min(band.len()).min(rising.len()).min(on.len()).min(off.len());
     let (new, band, rising, on, off) = (&new[..n], &mut band[..n], &mut rising[..n], &mut on[..n], &mut off[..n]);
     for i in 0..n {
-        let delta = new[i].wrapping_sub(band[i].get());
-        let up = u32::from(delta > 0);
-        let changed = u32::from(delta != 0);
-        let reversed = changed & (up ^ u32::from(rising[i]));
-        let count = delta.unsigned_abs() - reversed;
-        on[i] = count * up;
-        off[i] = count * (1 - up);
-        band[i] = B::of(new[i]);
-        rising[i] = ((changed & up) | ((1 - changed) & u32::from(rising[i]))) as u8;
+        let (floor, ceil) = (new[i] >> 1, (new[i] >> 1) + (new[i] & 1));
+        let (b, r) = (band[i].get(), i32::from(rising[i]));
+        let level = b + 1 - r;
+        let ups = (floor - level).max(0);
+        let downs = (level - ceil).max(0);
+        on[i] = ups as u32;
+        off[i] = downs as u32;
+        let (fired_up, fired_down) = (i32::from(ups > 0), i32::from(downs > 0));
+        let quiet = 1 - fired_up - fired_down;
+        band[i] = B::of(fired_up * floor + fired_down * (ceil - 1) + quiet * b);
+        rising[i] = (fired_up + quiet * r) as u8;
     }
 }
 

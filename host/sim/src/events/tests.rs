@@ -364,3 +364,16 @@ fn bands_beyond_i16_widen_the_storage_and_still_match_the_reference() {
     assert_eq!(stacks, reference);
     assert!(reference.iter().flatten().any(|&n| n > 10_000), "thousands of events per stack pixel and bin");
 }
+
+#[test]
+fn levels_reached_exactly_are_crossed_rising_and_falling_as_in_esim() {
+    // Threshold and intensities are exact binary fractions, so frames land exactly on levels (but not
+    // a window's last frame: its events would fall on the window's end, outside the stack).
+    let spec = EventStackSpec { sensor_width: 1, sensor_height: 1, downsample: 1, bins: 1, window_us: WINDOW_US };
+    let sensor: Sensor = Thresholds::Uniform { pixels: 1, contrast: 0.25 }.into();
+    let frames = [-0.25, -0.5, -0.25, -0.125, 0.0, 0.25, 0.0, -0.125, -0.25, -0.25, -0.75, -0.625];
+    let reference = reference_stacks(spec, &sensor, &[0.0], &frames, 4);
+    let band = band_stacks(spec, &sensor, &[0.0], &frames, 4);
+    assert_eq!(reference, [vec![1, 2], vec![2, 1], vec![0, 3]], "ESIM's counts (ON, OFF) per window");
+    assert_eq!(band, reference);
+}
