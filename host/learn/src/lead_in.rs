@@ -46,19 +46,15 @@ mod tests {
         let fresh = Env::new(model.clone(), Scenario::sample_training(&model, &mut rng));
         assert_eq!((at_start.time_s(), at_start.observation()), (0.0, fresh.observation()));
 
-        // Reference: the same draws, flown step by step here.
-        let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let led = start_episode(&model, &mut t, 40, &mut rng.clone()).unwrap();
-        let mut env = Env::new(model.clone(), Scenario::sample_training(&model, &mut rng));
-        let steps = rng.random_range(0..=40);
-        for _ in 0..steps {
-            let a = t.action(env.observation());
-            if env.step(a).unwrap().done.is_some() {
-                env.reset(Scenario::sample_training(&model, &mut rng));
-            }
-        }
-        assert_eq!(led.observation(), env.observation());
-        assert_eq!(led.quad(), env.quad());
+        // Reference: the same scenario flown by the teacher with `Env::fly`; the lead-in ends on its
+        // trajectory (the tiny teacher hovers, so no episode ends within 40 steps).
+        let led = start_episode(&model, &mut t, 40, &mut ChaCha8Rng::seed_from_u64(9)).unwrap();
+        let scenario = Scenario::sample_training(&model, &mut ChaCha8Rng::seed_from_u64(9));
+        let flown = Env::new(model.clone(), scenario).fly(&mut teacher.clone()).unwrap();
+        let k = (led.time_s() / model.quad.control_dt_s).round() as usize;
+        assert!(k > 0 && k <= 40, "{k} lead-in steps");
+        let at_end = evpilot_sim::trajectory::Sample::of(flown[k].t_s, led.quad(), flown[k].action, flown[k].reward);
+        assert_eq!(at_end, flown[k]);
     }
 
     #[test]
