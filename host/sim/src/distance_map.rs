@@ -31,11 +31,14 @@
 //! heading frame (no trigonometry, one data-dependent branch per tree), then, per remaining tree,
 //! locates the centre bin from the centre bearing (whose `atan2` the obstacle summary needs anyway)
 //! and walks outwards over the bin edges until an edge ray misses. Edges are precomputed unit
-//! vectors, so angles never need wrapping.
+//! vectors, so angles never need wrapping. The bearings and proximity terms of a batch of candidates
+//! come first, from the branch-free [`crate::fast_math`] functions in a loop that vectorises; the whole
+//! scan is compiled for AVX2 where the CPU has it.
 
 use thiserror::Error;
 
 use crate::config::SensorConfig;
+use crate::fast_math;
 use crate::forest::{Forest, Tree};
 
 /// Largest supported `n_bins` (as allowed by config validation); the edge table lives inline.
@@ -82,9 +85,10 @@ pub struct FovObstacles {
 }
 
 impl FovObstacles {
-    fn add(&mut self, surface_m: f64, rel_bearing_rad: f64) {
+    /// Counts a tree whose term `exp(−d_i − Δβ_i²)` is `proximity`.
+    fn add(&mut self, proximity: f64) {
         self.count += 1;
-        self.proximity_sum += (-surface_m - rel_bearing_rad * rel_bearing_rad).exp();
+        self.proximity_sum += proximity;
     }
 }
 
@@ -163,6 +167,38 @@ impl DistanceSensor {
         heading_xy: [f64; 2],
         out_bins_m: &mut [f64],
     ) -> Result<FovObstacles, DistanceMapError> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { self.scan_towards_avx2(forest, x_m, y_m, heading_xy, out_bins_m) };
+        }
+        self.scan_towards_lanes(forest, x_m, y_m, heading_xy, out_bins_m)
+    }
+
+    /// [`DistanceSensor::scan_towards_lanes`] compiled for AVX2 (the same IEEE operations: no FMA).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn scan_towards_avx2(
+        &self,
+        forest: &Forest,
+        x_m: f64,
+        y_m: f64,
+        heading_xy: [f64; 2],
+        out_bins_m: &mut [f64],
+    ) -> Result<FovObstacles, DistanceMapError> {
+        self.scan_towards_lanes(forest, x_m, y_m, heading_xy, out_bins_m)
+    }
+
+    /// The body of [`DistanceSensor::scan_towards`], inlined into each instruction-set variant.
+    #[inline(always)]
+    fn scan_towards_lanes(
+        &self,
+        forest: &Forest,
+        x_m: f64,
+        y_m: f64,
+        heading_xy: [f64; 2],
+        out_bins_m: &mut [f64],
+    ) -> Result<FovObstacles, DistanceMapError> {
         let n = self.n_bins;
         if out_bins_m.len() != n {
             return Err(DistanceMapError::BufferLength { expected: n, got: out_bins_m.len() });
@@ -220,19 +256,29 @@ impl DistanceSensor {
     }
 
     /// Lowers the bins to each candidate tree's exact minimum over them and adds it to `obstacles`.
+    #[inline(always)]
     fn lower_bins(&self, candidates: &[Candidate], out_bins_m: &mut [f64], obstacles: &mut FovObstacles) {
         let n = self.n_bins;
-        for &Candidate { c, radius_m } in candidates {
+        // The batch's bearings and proximity terms first, in a branch-free loop that vectorises.
+        let mut bearing_rad = [0.0; BATCH];
+        let mut proximity = [0.0; BATCH];
+        for (i, &Candidate { c, radius_m }) in candidates.iter().enumerate() {
+            let d_sq_m2 = c[0] * c[0] + c[1] * c[1];
+            let surface_m = if d_sq_m2 < radius_m * radius_m { 0.0 } else { d_sq_m2.sqrt() - radius_m };
+            let b = fast_math::atan2(c[1], c[0]);
+            bearing_rad[i] = b;
+            proximity[i] = fast_math::exp(-surface_m - b * b);
+        }
+        for (i, &Candidate { c, radius_m }) in candidates.iter().enumerate() {
             let d_sq_m2 = c[0] * c[0] + c[1] * c[1];
             let r_sq_m2 = radius_m * radius_m;
-            let bearing_rad = c[1].atan2(c[0]);
+            let bearing_rad = bearing_rad[i];
+            obstacles.add(proximity[i]);
             if d_sq_m2 < r_sq_m2 {
                 out_bins_m.fill(0.0);
-                obstacles.add(0.0, bearing_rad);
                 continue;
             }
             let surface_m = d_sq_m2.sqrt() - radius_m;
-            obstacles.add(surface_m, bearing_rad);
             let centre_in_fov = in_cone(cross(self.edges[n], c), cross(self.edges[0], c), self.fov_convex);
             if centre_in_fov {
                 let k = (((self.half_fov_rad - bearing_rad) * self.bins_per_rad).max(0.0) as usize).min(n - 1);
@@ -555,9 +601,9 @@ mod tests {
                 if w > PI { w - 2.0 * PI } else { w }
             };
             if d < t.radius_m {
-                out.add(0.0, rel);
+                out.add((-rel * rel).exp());
             } else if d - t.radius_m < cfg.max_range_m && rel.abs() - half_fov <= (t.radius_m / d).asin() {
-                out.add(d - t.radius_m, rel);
+                out.add((-(d - t.radius_m) - rel * rel).exp());
             }
         }
         out

@@ -122,6 +122,7 @@ impl Forest {
     /// Calls `f` once for every tree whose surface may meet the axis-aligned box
     /// `[min_xy_m, max_xy_m]`: all trees of the grid cells that overlap the box grown by the largest
     /// tree radius (a superset; callers filter exactly). Nothing for an empty or NaN box.
+    #[inline(always)]
     pub fn for_each_tree_in_box(&self, min_xy_m: [f64; 2], max_xy_m: [f64; 2], mut f: impl FnMut(&Tree)) {
         let Some(((x_lo, x_hi), (y_lo, y_hi))) = self.grid.spans(min_xy_m, max_xy_m) else { return };
         for iy in y_lo..=y_hi {

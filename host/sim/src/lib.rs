@@ -14,6 +14,7 @@ pub mod dynamics;
 pub mod env;
 pub mod error;
 pub mod events;
+pub mod fast_math;
 pub mod forest;
 pub mod math;
 pub mod observation;

@@ -12,6 +12,7 @@
 
 use crate::config::RewardWeights;
 use crate::distance_map::FovObstacles;
+use crate::fast_math::tanh;
 
 /// The six weighted terms of one step (or their sums over an episode).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -78,8 +79,7 @@ pub fn compute(w: &RewardWeights, x: &RewardInput) -> RewardTerms {
     let v_norm = norm(v);
     let v_along = (v[0] * c[0] + v[1] * c[1] + v[2] * c[2]) / c_norm;
     let v_err = norm([v[0] - c[0], v[1] - c[1], v[2] - c[2]]);
-    let r_prog =
-        (v_along + 1.0).tanh() * (c_norm - v_err + 1.0).tanh() * 0.25 * (v_norm / c_norm).min(1.0) - v[2].abs();
+    let r_prog = tanh(v_along + 1.0) * tanh(c_norm - v_err + 1.0) * 0.25 * (v_norm / c_norm).min(1.0) - v[2].abs();
 
     let da: f64 = x.action.iter().zip(&x.prev_action).map(|(a, b)| f64::from(a - b).powi(2)).sum();
     let r_act = -da.sqrt();
