@@ -126,8 +126,7 @@ impl Forest {
     pub fn for_each_tree_in_box(&self, min_xy_m: [f64; 2], max_xy_m: [f64; 2], mut f: impl FnMut(&Tree)) {
         let Some(((x_lo, x_hi), (y_lo, y_hi))) = self.grid.spans(min_xy_m, max_xy_m) else { return };
         for iy in y_lo..=y_hi {
-            let row = iy * self.grid.n_cells[0];
-            for tree in &self.grid.binned[self.grid.cell_start[row + x_lo]..self.grid.cell_start[row + x_hi + 1]] {
+            for tree in self.grid.cells(iy * self.grid.n_cells[0], x_lo, x_hi) {
                 f(tree);
             }
         }
@@ -160,9 +159,12 @@ struct Grid {
     origin_m: [f64; 2],
     cells_per_m: f64,
     n_cells: [usize; 2],
-    cell_start: Vec<usize>,
+    /// `u32` offsets: half the cache lines of `usize` on the hot path (a forest holds far fewer trees).
+    cell_start: Vec<u32>,
     binned: Vec<Tree>,
     max_radius_m: f64,
+    /// Scratch of [`Grid::rebuild`]: each tree's cell, in tree order.
+    cell_of_tree: Vec<u32>,
 }
 
 impl Grid {
@@ -170,11 +172,14 @@ impl Grid {
     /// `cell_m` (coarsened so that there are at most [`MAX_CELLS`] cells; the whole extent if `cell_m`
     /// is not finite and positive), reusing its buffers.
     fn rebuild(&mut self, trees: &[Tree], size_m: [f64; 2], cell_m: f64) {
+        assert!(u32::try_from(trees.len()).is_ok(), "a forest holds at most u32::MAX trees");
         let mut lo_m = [0.0_f64; 2];
         let mut hi_m = [f64::max(0.0, size_m[0]), f64::max(0.0, size_m[1])];
+        let mut max_radius_m = 0.0_f64;
         for t in trees {
             lo_m = [lo_m[0].min(t.x_m), lo_m[1].min(t.y_m)];
             hi_m = [hi_m[0].max(t.x_m), hi_m[1].max(t.y_m)];
+            max_radius_m = t.radius_m.max(max_radius_m);
         }
         let extent_m = [hi_m[0] - lo_m[0], hi_m[1] - lo_m[1]];
         let requested_m =
@@ -183,13 +188,16 @@ impl Grid {
         self.origin_m = lo_m;
         self.cells_per_m = 1.0 / side_m;
         self.n_cells = extent_m.map(|e| ((e / side_m).ceil() as usize).clamp(1, MAX_CELLS));
-        self.max_radius_m = trees.iter().fold(0.0, |m, t| t.radius_m.max(m));
+        self.max_radius_m = max_radius_m;
         // Counting sort by cell (stable). `cell_start[c + 1]` counts cell c, the prefix sums turn the
         // counts into each cell's end, placing decrements them back to each cell's start.
         self.cell_start.clear();
         self.cell_start.resize(self.n_cells[0] * self.n_cells[1] + 1, 0);
+        let mut cell_of_tree = std::mem::take(&mut self.cell_of_tree);
+        cell_of_tree.clear();
         for t in trees {
             let c = self.cell_of(t);
+            cell_of_tree.push(c as u32);
             self.cell_start[c + 1] += 1;
         }
         for c in 1..self.cell_start.len() {
@@ -197,16 +205,22 @@ impl Grid {
         }
         self.binned.clear();
         self.binned.resize(trees.len(), Tree { x_m: 0.0, y_m: 0.0, radius_m: 0.0 });
-        for t in trees.iter().rev() {
-            let c = self.cell_of(t);
-            let end = &mut self.cell_start[c + 1];
+        for (t, &c) in trees.iter().zip(&cell_of_tree).rev() {
+            let end = &mut self.cell_start[c as usize + 1];
             *end -= 1;
-            self.binned[*end] = *t;
+            self.binned[*end as usize] = *t;
         }
+        self.cell_of_tree = cell_of_tree;
         // Each `cell_start[c + 1]` now holds the start of cell c; shift back by one.
         self.cell_start.copy_within(1.., 0);
         let last = self.cell_start.len() - 1;
-        self.cell_start[last] = trees.len();
+        self.cell_start[last] = trees.len() as u32;
+    }
+
+    /// The trees of the cells `row + x_lo ..= row + x_hi` (contiguous in the CSR layout).
+    #[inline(always)]
+    fn cells(&self, row: usize, x_lo: usize, x_hi: usize) -> &[Tree] {
+        &self.binned[self.cell_start[row + x_lo] as usize..self.cell_start[row + x_hi + 1] as usize]
     }
 
     /// Index of the cell holding the tree's centre.
@@ -242,10 +256,7 @@ impl Grid {
     /// by the largest tree radius.
     fn rows_in_box(&self, min_xy_m: [f64; 2], max_xy_m: [f64; 2]) -> impl Iterator<Item = &[Tree]> {
         self.spans(min_xy_m, max_xy_m).into_iter().flat_map(move |((x_lo, x_hi), (y_lo, y_hi))| {
-            (y_lo..=y_hi).map(move |iy| {
-                let row = iy * self.n_cells[0];
-                &self.binned[self.cell_start[row + x_lo]..self.cell_start[row + x_hi + 1]]
-            })
+            (y_lo..=y_hi).map(move |iy| self.cells(iy * self.n_cells[0], x_lo, x_hi))
         })
     }
 }
