@@ -39,7 +39,7 @@ use thiserror::Error;
 
 use crate::config::SensorConfig;
 use crate::fast_math;
-use crate::forest::{Forest, Tree};
+use crate::forest::Forest;
 
 /// Largest supported `n_bins` (as allowed by config validation); the edge table lives inline.
 pub const MAX_BINS: usize = 64;
@@ -216,26 +216,28 @@ impl DistanceSensor {
         // + its radius from the sensor: in the box of that larger sector, grown by the grid.
         let sector_m = max_range_m + forest.max_tree_radius_m();
         let (min_xy_m, max_xy_m) = self.fov_box(x_m, y_m, cos_h, sin_h, sector_m);
-        forest.for_each_tree_in_box(min_xy_m, max_xy_m, |tree: &Tree| {
-            // Tree centre in the heading frame: c[0] forward, c[1] to the left.
-            let (dx_m, dy_m) = (tree.x_m - x_m, tree.y_m - y_m);
-            let c = [dx_m * cos_h + dy_m * sin_h, dy_m * cos_h - dx_m * sin_h];
-            let d_sq_m2 = c[0] * c[0] + c[1] * c[1];
-            let r_sq_m2 = tree.radius_m * tree.radius_m;
-            let reach_m = max_range_m + tree.radius_m;
-            let (cross_left, cross_right) = (cross(left, c), cross(right, c));
-            let keep = (d_sq_m2 < reach_m * reach_m)
-                & ((d_sq_m2 < r_sq_m2)
-                    | in_cone(cross_right, cross_left, self.fov_convex)
-                    | touches(left, c, cross_left, r_sq_m2)
-                    | touches(right, c, cross_right, r_sq_m2));
-            batch[len] = Candidate { c, radius_m: tree.radius_m };
-            len += usize::from(keep);
-            if len == BATCH {
-                self.lower_bins(&batch, out_bins_m, &mut obstacles);
-                len = 0;
+        for row in forest.tree_rows_in_box(min_xy_m, max_xy_m) {
+            for tree in row {
+                // Tree centre in the heading frame: c[0] forward, c[1] to the left.
+                let (dx_m, dy_m) = (tree.x_m - x_m, tree.y_m - y_m);
+                let c = [dx_m * cos_h + dy_m * sin_h, dy_m * cos_h - dx_m * sin_h];
+                let d_sq_m2 = c[0] * c[0] + c[1] * c[1];
+                let r_sq_m2 = tree.radius_m * tree.radius_m;
+                let reach_m = max_range_m + tree.radius_m;
+                let (cross_left, cross_right) = (cross(left, c), cross(right, c));
+                let keep = (d_sq_m2 < reach_m * reach_m)
+                    & ((d_sq_m2 < r_sq_m2)
+                        | in_cone(cross_right, cross_left, self.fov_convex)
+                        | touches(left, c, cross_left, r_sq_m2)
+                        | touches(right, c, cross_right, r_sq_m2));
+                batch[len] = Candidate { c, radius_m: tree.radius_m };
+                len += usize::from(keep);
+                if len == BATCH {
+                    self.lower_bins(&batch, out_bins_m, &mut obstacles);
+                    len = 0;
+                }
             }
-        });
+        }
         self.lower_bins(&batch[..len], out_bins_m, &mut obstacles);
         Ok(obstacles)
     }
@@ -409,6 +411,7 @@ fn in_cone(cross_right: f64, cross_left: f64, convex: bool) -> bool {
 mod tests {
     use super::*;
     use crate::config::WorldConfig;
+    use crate::forest::Tree;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use std::f64::consts::PI;

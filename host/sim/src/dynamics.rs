@@ -252,7 +252,13 @@ impl QuadModel {
     /// in `state`, within the motor range, rad/s.
     #[inline(always)]
     pub fn rotor_setpoints_rad_s<T: Real>(&self, state: &QuadState<T>, cmd: &Ctbr<T>) -> [T; 4] {
-        self.rate_controller(state, cmd).map(|f| self.omega_of_thrust_t(f))
+        // A loop rather than `array::map`, which the compiler may leave out of line (and then without
+        // the caller's AVX2).
+        let mut omega = self.rate_controller(state, cmd);
+        for w in &mut omega {
+            *w = self.omega_of_thrust_t(*w);
+        }
+        omega
     }
 
     /// One substep driven by rotor speed setpoints (an ESC's, e.g. from an external flight

@@ -122,14 +122,19 @@ impl Forest {
     /// Calls `f` once for every tree whose surface may meet the axis-aligned box
     /// `[min_xy_m, max_xy_m]`: all trees of the grid cells that overlap the box grown by the largest
     /// tree radius (a superset; callers filter exactly). Nothing for an empty or NaN box.
-    #[inline(always)]
     pub fn for_each_tree_in_box(&self, min_xy_m: [f64; 2], max_xy_m: [f64; 2], mut f: impl FnMut(&Tree)) {
-        let Some(((x_lo, x_hi), (y_lo, y_hi))) = self.grid.spans(min_xy_m, max_xy_m) else { return };
-        for iy in y_lo..=y_hi {
-            for tree in self.grid.cells(iy * self.grid.n_cells[0], x_lo, x_hi) {
-                f(tree);
-            }
+        for row in self.tree_rows_in_box(min_xy_m, max_xy_m) {
+            row.iter().for_each(&mut f);
         }
+    }
+
+    /// The trees of [`Forest::for_each_tree_in_box`] as one slice per grid row, for hot loops that
+    /// should not go through a callback.
+    #[inline(always)]
+    pub fn tree_rows_in_box(&self, min_xy_m: [f64; 2], max_xy_m: [f64; 2]) -> impl Iterator<Item = &[Tree]> {
+        // An empty row range when the box misses the grid.
+        let ((x_lo, x_hi), (y_lo, y_hi)) = self.grid.spans(min_xy_m, max_xy_m).unwrap_or(((0, 0), (1, 0)));
+        (y_lo..=y_hi).map(move |iy| self.grid.cells(iy * self.grid.n_cells[0], x_lo, x_hi))
     }
 
     /// Whether a sphere of radius `radius_m` moving on the straight segment `p0 → p1` (world, m) touches
@@ -141,7 +146,7 @@ impl Forest {
         let len_sq_m2 = sx_m * sx_m + sy_m * sy_m;
         let min_xy_m = [ax_m.min(p1[0]) - radius_m, ay_m.min(p1[1]) - radius_m];
         let max_xy_m = [ax_m.max(p1[0]) + radius_m, ay_m.max(p1[1]) + radius_m];
-        self.grid.rows_in_box(min_xy_m, max_xy_m).flatten().any(|tree| {
+        self.tree_rows_in_box(min_xy_m, max_xy_m).flatten().any(|tree| {
             let (cx_m, cy_m) = (tree.x_m - ax_m, tree.y_m - ay_m);
             // Parameter of the point of the segment closest to the axis, clamped to the segment.
             let s = if len_sq_m2 > 0.0 { ((cx_m * sx_m + cy_m * sy_m) / len_sq_m2).clamp(0.0, 1.0) } else { 0.0 };
@@ -250,14 +255,6 @@ impl Grid {
         let grow_m = self.max_radius_m;
         let x_span = self.span(0, min_xy_m[0] - grow_m, max_xy_m[0] + grow_m);
         x_span.zip(self.span(1, min_xy_m[1] - grow_m, max_xy_m[1] + grow_m))
-    }
-
-    /// Per grid row, the slice of trees in the cells overlapping the box `[min_xy_m, max_xy_m]` grown
-    /// by the largest tree radius.
-    fn rows_in_box(&self, min_xy_m: [f64; 2], max_xy_m: [f64; 2]) -> impl Iterator<Item = &[Tree]> {
-        self.spans(min_xy_m, max_xy_m).into_iter().flat_map(move |((x_lo, x_hi), (y_lo, y_hi))| {
-            (y_lo..=y_hi).map(move |iy| self.cells(iy * self.n_cells[0], x_lo, x_hi))
-        })
     }
 }
 
