@@ -36,7 +36,7 @@ pub fn tanh(x: f64) -> f64 {
     ((1.0 - t) / (1.0 + t)).copysign(x)
 }
 
-/// `atan2(y, x)` in `[-π, π]`, the angle of the point `(x, y)`; `(0, 0)` gives 0.
+/// `atan2(y, x)` in `[-π, π]`, the angle of the point `(x, y)` for finite coordinates; `(0, 0)` gives 0.
 #[inline(always)]
 pub fn atan2(y: f64, x: f64) -> f64 {
     const P: [f64; 5] = [
