@@ -263,13 +263,14 @@ impl DistanceSensor {
         let n = self.n_bins;
         // The batch's bearings and proximity terms first, in a branch-free loop that vectorises.
         let mut bearing_rad = [0.0; BATCH];
+        let mut surface_m = [0.0; BATCH];
         let mut proximity = [0.0; BATCH];
         for (i, &Candidate { c, radius_m }) in candidates.iter().enumerate() {
             let d_sq_m2 = c[0] * c[0] + c[1] * c[1];
-            let surface_m = if d_sq_m2 < radius_m * radius_m { 0.0 } else { d_sq_m2.sqrt() - radius_m };
+            let s = if d_sq_m2 < radius_m * radius_m { 0.0 } else { d_sq_m2.sqrt() - radius_m };
             let b = fast_math::atan2(c[1], c[0]);
-            bearing_rad[i] = b;
-            proximity[i] = fast_math::exp(-surface_m - b * b);
+            (bearing_rad[i], surface_m[i]) = (b, s);
+            proximity[i] = fast_math::exp(-s - b * b);
         }
         for (i, &Candidate { c, radius_m }) in candidates.iter().enumerate() {
             let d_sq_m2 = c[0] * c[0] + c[1] * c[1];
@@ -280,7 +281,7 @@ impl DistanceSensor {
                 out_bins_m.fill(0.0);
                 continue;
             }
-            let surface_m = d_sq_m2.sqrt() - radius_m;
+            let surface_m = surface_m[i];
             let centre_in_fov = in_cone(cross(self.edges[n], c), cross(self.edges[0], c), self.fov_convex);
             if centre_in_fov {
                 let k = (((self.half_fov_rad - bearing_rad) * self.bins_per_rad).max(0.0) as usize).min(n - 1);
