@@ -134,9 +134,12 @@ pub fn evaluate_with(
         std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: dir.to_path_buf(), source })?;
     }
     let success_m = model.cfg.task.success_distance_m;
+    // Fix the caller's LibTorch thread count before the workers lower the default for new threads.
+    tch::get_num_threads();
     let runs = cases
         .par_iter()
         .map(|case| {
+            one_torch_thread_here();
             let scenario = case.scenario(model);
             let forest = out_dir.map(|_| scenario.forest.clone());
             let (samples, stats) = fly(case, scenario)?;
@@ -162,6 +165,19 @@ pub fn evaluate_with(
         per_density: summarise(&runs),
         runs,
     })
+}
+
+/// Runs the calling thread's LibTorch operations on that thread alone.
+///
+/// Parallel flights run on rayon's workers, so the cores are already busy. A worker whose LibTorch
+/// operations used OpenMP would start a team of its own; libgomp, then managing more threads than
+/// there are CPUs, cuts every team's spin-wait short for the rest of the process, and the main
+/// thread's training ran 1.5x to 2.4x slower after an evaluation. LibTorch's default for threads that
+/// have not used it yet becomes one thread too.
+pub fn one_torch_thread_here() {
+    if tch::get_num_threads() != 1 {
+        tch::set_num_threads(1);
+    }
 }
 
 /// [`evaluate_with`] for a [`Policy`] flying the simulator directly; `make_policy` gives each parallel
@@ -325,6 +341,22 @@ mod tests {
         let blocked = fly_in(&model, vec![Tree { x_m: x + 15.0, y_m: y, radius_m: 0.5 }]);
         assert!(!blocked.success && blocked.end == "tree", "{blocked:?}");
         assert!((13.0..15.0).contains(&blocked.progress_m), "{blocked:?}");
+    }
+
+    #[test]
+    fn parallel_flights_use_one_torch_thread_and_the_caller_keeps_its_own() {
+        let model = EnvModel::new(SimConfig::default()).unwrap();
+        let before = tch::get_num_threads();
+        let seen = std::sync::Mutex::new(Vec::new());
+        let fly = |_: &EvalCase, scenario: Scenario| {
+            seen.lock().unwrap().push(tch::get_num_threads());
+            let env = Env::new(model.clone(), scenario);
+            Ok((Vec::new(), env.state().stats))
+        };
+        let cases: Vec<_> = (0..8).map(|i| EvalCase { index: i, density_per_m2: 0.04, seed: i as u64 }).collect();
+        evaluate_with(&model, "threads", &cases, &fly, None, &|| ()).unwrap();
+        assert_eq!(seen.into_inner().unwrap(), vec![1; 8]);
+        assert_eq!(tch::get_num_threads(), before);
     }
 
     #[test]
