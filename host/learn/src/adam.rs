@@ -8,8 +8,12 @@ use tch::{Kind, Tensor};
 #[derive(Debug)]
 pub struct Adam {
     params: Vec<(String, Tensor)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    /// First moments of every parameter, flat, in `params` order (see `offsets`).
+    m: Tensor,
+    /// Second moments, laid out as `m`.
+    v: Tensor,
+    /// Start of each parameter in the flat moments, and the total length last.
+    offsets: Vec<i64>,
     /// Number of steps taken.
     pub steps: i64,
     beta1: f64,
@@ -22,9 +26,16 @@ impl Adam {
     /// as CleanRL's PPO when `ppo_eps`).
     pub fn new(mut params: Vec<(String, Tensor)>, eps: f64) -> Self {
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        Self { params, m, v, steps: 0, beta1: 0.9, beta2: 0.999, eps }
+        let mut offsets = vec![0i64];
+        for (_, p) in &params {
+            offsets.push(offsets[offsets.len() - 1] + p.numel() as i64);
+        }
+        let zeros = || match params.first() {
+            Some((_, p)) => Tensor::zeros([offsets[params.len()]], (p.kind(), p.device())),
+            None => Tensor::zeros([0], (Kind::Float, tch::Device::Cpu)),
+        };
+        let (m, v) = (zeros(), zeros());
+        Self { params, m, v, offsets, steps: 0, beta1: 0.9, beta2: 0.999, eps }
     }
 
     /// Clears every gradient.
@@ -37,12 +48,18 @@ impl Adam {
     /// Scales the gradients so their global L2 norm is at most `max_norm`; returns the norm before.
     pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
         let total: f64 = tch::no_grad(|| {
-            self.params
+            let sums: Vec<Tensor> = self
+                .params
                 .iter()
                 .map(|(_, p)| p.grad())
                 .filter(Tensor::defined)
-                .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double).double_value(&[]))
-                .sum()
+                .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double))
+                .collect();
+            if sums.is_empty() {
+                return 0.0;
+            }
+            // One read for all of them, summed in parameter order.
+            Vec::<f64>::try_from(&Tensor::stack(&sums, 0)).expect("double sums read as f64").iter().sum()
         });
         let norm = total.sqrt();
         if norm > max_norm {
@@ -59,53 +76,72 @@ impl Adam {
         norm
     }
 
-    /// One Adam step at learning rate `lr` with the current gradients.
+    /// One Adam step with learning rate `lr` (bias-corrected); parameters without a gradient are
+    /// left alone, moments included.
+    ///
+    /// The element-wise operations run once per run of consecutive parameters that have gradients,
+    /// over their flat moments, rather than once per parameter: the same operations on every element,
+    /// so the same bits, in a handful of LibTorch calls.
     pub fn step(&mut self, lr: f64) {
         self.steps += 1;
         let t = self.steps as i32;
         let (bc1, bc2) = (1.0 - self.beta1.powi(t), 1.0 - self.beta2.powi(t));
         tch::no_grad(|| {
-            for (((_, p), m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
+            let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).collect();
+            let mut first = 0;
+            while first < grads.len() {
+                if !grads[first].defined() {
+                    first += 1;
                     continue;
                 }
+                let last = (first..grads.len()).take_while(|&i| grads[i].defined()).last().unwrap_or(first);
+                let (start, len) = (self.offsets[first], self.offsets[last + 1] - self.offsets[first]);
+                let flat: Vec<Tensor> = grads[first..=last].iter().map(|g| g.reshape([-1])).collect();
+                let g = Tensor::cat(&flat, 0);
+                let mut m = self.m.narrow(0, start, len);
+                let mut v = self.v.narrow(0, start, len);
                 let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
                 let _ = v.g_mul_scalar_(self.beta2).g_add_(&(&g * &g * (1.0 - self.beta2)));
-                let denom = (&*v / bc2).sqrt() + self.eps;
-                let update = (&*m / bc1) / denom * lr;
-                let _ = p.g_sub_(&update);
+                let denom = (&v / bc2).sqrt() + self.eps;
+                let update = (&m / bc1) / denom * lr;
+                for i in first..=last {
+                    let (at, n) = (self.offsets[i] - start, self.offsets[i + 1] - self.offsets[i]);
+                    let p = &mut self.params[i].1;
+                    let _ = p.g_sub_(&update.narrow(0, at, n).view_(p.size()));
+                }
+                first = last + 1;
             }
         });
     }
 
-    /// Named state tensors (`adam.m.<param>`, `adam.v.<param>`) for a checkpoint.
-    pub fn state(&self) -> Vec<(String, &Tensor)> {
-        let names = self.params.iter().map(|(n, _)| n);
-        names
-            .clone()
-            .zip(&self.m)
-            .map(|(n, t)| (format!("adam.m.{n}"), t))
-            .chain(names.zip(&self.v).map(|(n, t)| (format!("adam.v.{n}"), t)))
+    /// The moment tensors (views of the flat moments, shaped as their parameters) under checkpoint
+    /// names `adam.m.<param>` and `adam.v.<param>`.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let moments = [("m", &self.m), ("v", &self.v)];
+        moments
+            .into_iter()
+            .flat_map(|(which, flat)| {
+                self.params.iter().enumerate().map(move |(i, (name, p))| {
+                    let n = self.offsets[i + 1] - self.offsets[i];
+                    (format!("adam.{which}.{name}"), flat.narrow(0, self.offsets[i], n).view_(p.size()))
+                })
+            })
             .collect()
     }
 
-    /// Restores the moments from `tensor(name)` (flat data) and the step count.
+    /// Restores the step count and the moments from `tensor(name)` (names as [`Adam::state`]).
     pub fn restore(
         &mut self,
         steps: i64,
         mut tensor: impl FnMut(&str) -> Result<Vec<f32>, crate::LearnError>,
     ) -> Result<(), crate::LearnError> {
         tch::no_grad(|| {
-            for (((name, p), m), v) in self.params.iter().zip(&mut self.m).zip(&mut self.v) {
-                for (which, t) in [("m", &mut *m), ("v", &mut *v)] {
-                    let key = format!("adam.{which}.{name}");
-                    let data = tensor(&key)?;
-                    if data.len() != t.numel() {
-                        return Err(crate::LearnError::Shape { name: key, expected: t.numel(), got: data.len() });
-                    }
-                    t.copy_(&Tensor::from_slice(&data).reshape(p.size()));
+            for (name, mut t) in self.state() {
+                let data = tensor(&name)?;
+                if data.len() != t.numel() {
+                    return Err(crate::LearnError::Shape { name, expected: t.numel(), got: data.len() });
                 }
+                t.copy_(&Tensor::from_slice(&data).reshape(t.size()));
             }
             Ok(())
         })?;
@@ -134,6 +170,51 @@ mod tests {
             v = 0.999 * v + 0.001 * g * g;
             xr -= 0.1 * (m / (1.0 - 0.9f64.powi(t))) / ((v / (1.0 - 0.999f64.powi(t))).sqrt() + 1e-8);
             assert!((x.double_value(&[0]) - xr).abs() < 1e-5, "step {t}");
+        }
+    }
+
+    /// A parameter that never gets a gradient, between two that do, splits the flat step in two
+    /// runs: it and its moments stay as they were, and the others follow the scalar update, their
+    /// moments read back under their own names.
+    #[test]
+    fn a_parameter_without_gradient_is_left_alone() {
+        let a = Tensor::from_slice(&[0.5f32, -1.0]).set_requires_grad(true);
+        let b = Tensor::from_slice(&[7.0f32]).set_requires_grad(true);
+        let c = Tensor::from_slice(&[2.0f32]).set_requires_grad(true);
+        let params = [("a", &a), ("b", &b), ("c", &c)].map(|(n, t)| (n.to_owned(), t.shallow_clone()));
+        let mut adam = Adam::new(params.into(), 1e-8);
+        let mut x = [0.5f64, -1.0, 2.0];
+        let (mut m, mut v) = ([0.0f64; 3], [0.0f64; 3]);
+        for t in 1..=10 {
+            adam.zero_grad();
+            // d/da Σ(a − 3)² = 2(a − 3); d/dc c² = 2c; b takes no part.
+            ((&a - 3.0).pow_tensor_scalar(2).sum(Kind::Float) + (&c * &c).sum(Kind::Float)).backward();
+            adam.step(0.05);
+            for k in 0..3 {
+                let g = if k < 2 { 2.0 * (x[k] - 3.0) } else { 2.0 * x[k] };
+                m[k] = 0.9 * m[k] + 0.1 * g;
+                v[k] = 0.999 * v[k] + 0.001 * g * g;
+                x[k] -= 0.05 * (m[k] / (1.0 - 0.9f64.powi(t))) / ((v[k] / (1.0 - 0.999f64.powi(t))).sqrt() + 1e-8);
+            }
+        }
+        assert!(!b.grad().defined());
+        let got = [a.double_value(&[0]), a.double_value(&[1]), c.double_value(&[0])];
+        for (g, r) in got.iter().zip(&x) {
+            assert!((g - r).abs() < 1e-5, "{got:?} vs {x:?}");
+        }
+        assert_eq!(b.double_value(&[0]), 7.0);
+        let state: Vec<(String, Vec<f64>)> = adam
+            .state()
+            .into_iter()
+            .map(|(n, t)| (n, crate::mlp::tensor_to_vec(&t).into_iter().map(f64::from).collect()))
+            .collect();
+        let names: Vec<&str> = state.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["adam.m.a", "adam.m.b", "adam.m.c", "adam.v.a", "adam.v.b", "adam.v.c"]);
+        let want = [&m[..2], &[0.0], &m[2..], &v[..2], &[0.0], &v[2..]];
+        for ((name, got), want) in state.iter().zip(want) {
+            let close =
+                got.len() == want.len() && got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-4 * w.abs().max(1.0));
+            assert!(close, "{name}: {got:?} vs {want:?}");
         }
     }
 

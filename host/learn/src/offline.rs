@@ -286,7 +286,7 @@ impl Optimisers {
         for (prefix, opt) in [("sim", &self.sim), ("real", &self.real)] {
             for (name, t) in opt.state() {
                 let shape = t.size().iter().map(|&s| s as usize).collect();
-                c.put_f32(format!("{prefix}.{name}"), shape, crate::mlp::tensor_to_vec(t));
+                c.put_f32(format!("{prefix}.{name}"), shape, crate::mlp::tensor_to_vec(&t));
             }
             c.metadata.insert(format!("{prefix}_adam_steps"), opt.steps.to_string());
         }

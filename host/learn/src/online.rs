@@ -507,7 +507,7 @@ pub fn train(
         round += 1;
         let mut c = student.checkpoint();
         for (name, t) in adam.state() {
-            c.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), crate::mlp::tensor_to_vec(t));
+            c.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), crate::mlp::tensor_to_vec(&t));
         }
         c.put_f32("buffer.obs", vec![buffer.obs.len()], buffer.obs.clone());
         c.put_f32("buffer.action", vec![buffer.action.len()], buffer.action.clone());

@@ -624,7 +624,7 @@ impl Ppo {
         let mut c = Checkpoint::default();
         c.put_vars(&self.net.vs);
         for (name, t) in self.adam.state() {
-            c.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), tensor_to_vec(t));
+            c.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), tensor_to_vec(&t));
         }
         crate::teacher::put_norm(&mut c, "obs_norm", &self.obs_norm);
         crate::teacher::put_norm(&mut c, "ret_norm", &self.ret_norm);
