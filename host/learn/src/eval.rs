@@ -174,7 +174,7 @@ pub fn evaluate_with(
 /// there are CPUs, cuts every team's spin-wait short for the rest of the process, and the main
 /// thread's training ran 1.5x to 2.4x slower after an evaluation. LibTorch's default for threads that
 /// have not used it yet becomes one thread too.
-pub fn one_torch_thread_here() {
+fn one_torch_thread_here() {
     if tch::get_num_threads() != 1 {
         tch::set_num_threads(1);
     }
