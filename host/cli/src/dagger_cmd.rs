@@ -57,6 +57,10 @@ pub struct DaggerArgs {
     /// Start from fresh networks (DAgger) or from the offline student (BC+DAgger).
     #[arg(long, value_enum, default_value = "offline")]
     pub from: DaggerStart,
+    /// Seed the rollouts, updates and fresh networks with this instead of the config's `seed`, into
+    /// `<stage>-seed<N>/`.
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Train again even when the stage's output exists for the same config hash.
     #[arg(long)]
     pub force: bool,
@@ -66,20 +70,21 @@ pub struct DaggerArgs {
 pub fn run(args: &DaggerArgs) -> Result<()> {
     let cfg = PipelineConfig::load(&args.config)?;
     let run_dir = args.runs_dir.join(&cfg.name);
-    let (dir, s) = dagger_stage(&cfg, &run_dir, args.from, args.force)?;
+    let (dir, s) = dagger_stage(&cfg, &run_dir, args.from, args.seed, args.force)?;
     print!("{}", s.lines());
     println!("student: {}", dagger::student_path(&dir).display());
     Ok(())
 }
 
-/// Trains and evaluates the baseline unless done for the config hash.
+/// Trains and evaluates the baseline unless done for the config hash; `seed` replaces the config's.
 pub fn dagger_stage(
     cfg: &PipelineConfig,
     run_dir: &Path,
     from: DaggerStart,
+    seed: Option<u64>,
     force: bool,
 ) -> Result<(PathBuf, OnlineTraining)> {
-    let name = from.stage();
+    let name = &crate::online_cmd::seeded_name(from.stage().to_owned(), seed);
     let hash = cfg.stage_hash(StageDeps::DAGGER)?;
     let stage = Stage::new(run_dir, name, &hash);
     if !force && let Some(summary) = stage.finished_summary()? {
@@ -102,7 +107,7 @@ pub fn dagger_stage(
         from.start(),
         &cfg.online,
         &cfg.dagger,
-        cfg.seed,
+        seed.unwrap_or(cfg.seed),
         &stage.dir,
         &mut |r| {
             bar.set_position(r.round as u64 + 1);

@@ -104,11 +104,11 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     crate::run::main_job(&config, &args.runs_dir, force)?;
     let teacher = EvalReport::read(&run_dir.join("teacher").join("eval").join("eval.json"))?;
     let (_, bc) = offline_stage(&cfg, &run_dir, cfg.offline.use_real, true, force)?;
-    let base = Variant { align: cfg.online.offline_align, trainable: cfg.online.trainable };
+    let base = Variant::of(&cfg);
     let (online_dir, approx) = online_stage(&cfg, &run_dir, base, true, force)?;
     let mut baselines = Vec::new();
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
-        baselines.push((from, crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, force)?.1));
+        baselines.push((from, crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?.1));
     }
 
     // Table 4: without real-world data, without the offline alignment; held-out metrics for each.

@@ -31,6 +31,10 @@ pub struct OnlineArgs {
     /// vector_fusion, decoder, biases or last_layer; into `online-<part>/`.
     #[arg(long, value_parser = parse_trainable)]
     pub trainable: Option<Trainable>,
+    /// Seed the rollouts and updates with this instead of the config's `seed`, into
+    /// `online-seed<N>/` (several seeds of one method on the same offline student).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Continue from the last checkpoint of an interrupted run instead of starting over.
     #[arg(long)]
     pub resume: bool,
@@ -85,7 +89,7 @@ pub fn run(args: &OnlineArgs) -> Result<()> {
     let cfg = PipelineConfig::load(&args.config)?;
     let run_dir = args.runs_dir.join(&cfg.name);
     let align = cfg.online.offline_align && !args.no_offline_align;
-    let variant = Variant { align, trainable: args.trainable.unwrap_or(cfg.online.trainable) };
+    let variant = Variant { align, trainable: args.trainable.unwrap_or(cfg.online.trainable), seed: args.seed };
     let (dir, s) = online_stage(&cfg, &run_dir, variant, args.resume, args.force)?;
     print!("{}", s.training.lines());
     println!("student: {}", OnlineFiles::in_dir(&dir).student.display());
@@ -98,25 +102,40 @@ fn parse_trainable(s: &str) -> Result<Trainable, String> {
         .map_err(|_| format!("`{s}`: one of vector_fusion, decoder, biases, last_layer"))
 }
 
-/// Which online run: with or without the offline alignment, and the trained part of A.
+/// Which online run: with or without the offline alignment, the trained part of A, and the seed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Variant {
     /// The offline alignment update.
     pub align: bool,
     /// The trained part of the shared decoder.
     pub trainable: Trainable,
+    /// The rollouts' and updates' seed instead of the config's.
+    pub seed: Option<u64>,
 }
 
 impl Variant {
+    /// The config's own run.
+    pub fn of(cfg: &PipelineConfig) -> Self {
+        Self { align: cfg.online.offline_align, trainable: cfg.online.trainable, seed: None }
+    }
+
     /// The stage directory name: `online`, `online-no-align`, with `-<part>` when `trainable` is not
-    /// the config's.
+    /// the config's and `-seed<N>` with a seed of its own.
     fn stage_name(self, cfg: &PipelineConfig) -> String {
-        let base = if self.align { "online" } else { "online-no-align" };
-        if self.trainable == cfg.online.trainable {
-            return base.to_owned();
+        let mut name = (if self.align { "online" } else { "online-no-align" }).to_owned();
+        if self.trainable != cfg.online.trainable {
+            let part = toml::Value::try_from(self.trainable).map(|v| v.as_str().unwrap_or_default().to_owned());
+            name = format!("{name}-{}", part.unwrap_or_default());
         }
-        let part = toml::Value::try_from(self.trainable).map(|v| v.as_str().unwrap_or_default().to_owned());
-        format!("{base}-{}", part.unwrap_or_default())
+        seeded_name(name, self.seed)
+    }
+}
+
+/// `name`, with `-seed<N>` for a seed other than the config's.
+pub fn seeded_name(name: String, seed: Option<u64>) -> String {
+    match seed {
+        Some(s) => format!("{name}-seed{s}"),
+        None => name,
     }
 }
 
@@ -159,7 +178,7 @@ pub fn online_stage(
         &off.student,
         align_set.as_ref(),
         &online,
-        cfg.seed,
+        variant.seed.unwrap_or(cfg.seed),
         &stage.dir,
         resume,
         &mut |r| {
@@ -176,7 +195,7 @@ pub fn online_stage(
     if frames != 0 {
         anyhow::bail!("the online stage rendered {frames} frames; it must render none");
     }
-    let label = match (align, variant.trainable == cfg.online.trainable) {
+    let label = match (align, variant.trainable == cfg.online.trainable && variant.seed.is_none()) {
         (true, true) => "Approx IL (offline + online through F̂_S, no rendering)".to_owned(),
         (false, true) => "Approx IL w/o offline alignment".to_owned(),
         (_, false) => format!("Approx IL ({name})"),
@@ -208,9 +227,12 @@ mod tests {
         let cfg = PipelineConfig::load(&path).unwrap();
         assert_eq!(parse_trainable("biases"), Ok(Trainable::Biases));
         assert!(parse_trainable("bias").unwrap_err().contains("last_layer"));
-        let name = |align, trainable| Variant { align, trainable }.stage_name(&cfg);
+        let name = |align, trainable| Variant { align, trainable, seed: None }.stage_name(&cfg);
         assert_eq!(name(true, cfg.online.trainable), "online");
         assert_eq!(name(false, cfg.online.trainable), "online-no-align");
         assert_eq!(name(true, Trainable::LastLayer), "online-last_layer");
+        let seeded = Variant { seed: Some(7), ..Variant::of(&cfg) };
+        assert_eq!(seeded.stage_name(&cfg), "online-seed7");
+        assert_eq!(Variant { trainable: Trainable::Biases, ..seeded }.stage_name(&cfg), "online-biases-seed7");
     }
 }

@@ -68,7 +68,7 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     let plots = if use_real { "offline/eval" } else { "offline-no-real/eval" };
     methods.push(Method { stage: "offline", plots, report: offline.eval.clone(), wall_s: offline.eval_wall_s });
     let align = cfg.online.offline_align;
-    let variant = crate::online_cmd::Variant { align, trainable: cfg.online.trainable };
+    let variant = crate::online_cmd::Variant::of(&cfg);
     let (_, online) = crate::online_cmd::online_stage(&cfg, &run_dir, variant, true, force)?;
     let plots = if align { "online/eval" } else { "online-no-align/eval" };
     methods.push(Method {
@@ -79,7 +79,7 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     });
     let mut baselines = Vec::new();
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
-        let (_, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, force)?;
+        let (_, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?;
         methods.push(Method {
             stage: from.stage(),
             plots: from.stage(),
