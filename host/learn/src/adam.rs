@@ -26,10 +26,11 @@ impl Adam {
     /// as CleanRL's PPO when `ppo_eps`).
     pub fn new(mut params: Vec<(String, Tensor)>, eps: f64) -> Self {
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        let mut offsets = vec![0i64];
-        for (_, p) in &params {
-            offsets.push(offsets[offsets.len() - 1] + p.numel() as i64);
-        }
+        let sizes = params.iter().scan(0i64, |end, (_, p)| {
+            *end += p.numel() as i64;
+            Some(*end)
+        });
+        let offsets: Vec<i64> = std::iter::once(0).chain(sizes).collect();
         let zeros = || match params.first() {
             Some((_, p)) => Tensor::zeros([offsets[params.len()]], (p.kind(), p.device())),
             None => Tensor::zeros([0], (Kind::Float, tch::Device::Cpu)),
@@ -90,26 +91,25 @@ impl Adam {
             let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).collect();
             let mut first = 0;
             while first < grads.len() {
-                if !grads[first].defined() {
-                    first += 1;
-                    continue;
+                // The run `first..end` of parameters with gradients (empty when `first` has none).
+                let end = (first..grads.len()).find(|&i| !grads[i].defined()).unwrap_or(grads.len());
+                if end > first {
+                    let (start, len) = (self.offsets[first], self.offsets[end] - self.offsets[first]);
+                    let flat: Vec<Tensor> = grads[first..end].iter().map(|g| g.reshape([-1])).collect();
+                    let g = Tensor::cat(&flat, 0);
+                    let mut m = self.m.narrow(0, start, len);
+                    let mut v = self.v.narrow(0, start, len);
+                    let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
+                    let _ = v.g_mul_scalar_(self.beta2).g_add_(&(&g * &g * (1.0 - self.beta2)));
+                    let denom = (&v / bc2).sqrt() + self.eps;
+                    let update = (&m / bc1) / denom * lr;
+                    for i in first..end {
+                        let (at, n) = (self.offsets[i] - start, self.offsets[i + 1] - self.offsets[i]);
+                        let p = &mut self.params[i].1;
+                        let _ = p.g_sub_(&update.narrow(0, at, n).view_(p.size()));
+                    }
                 }
-                let last = (first..grads.len()).take_while(|&i| grads[i].defined()).last().unwrap_or(first);
-                let (start, len) = (self.offsets[first], self.offsets[last + 1] - self.offsets[first]);
-                let flat: Vec<Tensor> = grads[first..=last].iter().map(|g| g.reshape([-1])).collect();
-                let g = Tensor::cat(&flat, 0);
-                let mut m = self.m.narrow(0, start, len);
-                let mut v = self.v.narrow(0, start, len);
-                let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
-                let _ = v.g_mul_scalar_(self.beta2).g_add_(&(&g * &g * (1.0 - self.beta2)));
-                let denom = (&v / bc2).sqrt() + self.eps;
-                let update = (&m / bc1) / denom * lr;
-                for i in first..=last {
-                    let (at, n) = (self.offsets[i] - start, self.offsets[i + 1] - self.offsets[i]);
-                    let p = &mut self.params[i].1;
-                    let _ = p.g_sub_(&update.narrow(0, at, n).view_(p.size()));
-                }
-                first = last + 1;
+                first = end + 1;
             }
         });
     }
