@@ -192,6 +192,15 @@ impl<'a> Companion<'a> {
         }
     }
 
+    /// Reads the flight controller's link and the state datagrams that came by `now_us`.
+    fn receive_state(&mut self, now_us: u64) -> Result<(), CompanionError> {
+        self.receive_fc(now_us)?;
+        if let Some(src) = self.io.udp_state.as_mut() {
+            src.poll(&mut self.tracker, now_us)?;
+        }
+        Ok(())
+    }
+
     /// The bytes of `setpoint` in the configured protocol, with a heartbeat once a second over MAVLink.
     fn encode(
         &mut self,
@@ -227,10 +236,7 @@ impl<'a> Companion<'a> {
     /// schedule; returns its log record (also written to the log).
     pub fn step(&mut self, now_us: u64, late_us: u32) -> Result<LogRecord, CompanionError> {
         let work_start = Instant::now();
-        self.receive_fc(now_us)?;
-        if let Some(src) = self.io.udp_state.as_mut() {
-            src.poll(&mut self.tracker, now_us)?;
-        }
+        self.receive_state(now_us)?;
         if let Some(cmd) = self.io.command.as_mut().map(UdpCommand::poll).transpose()?.flatten() {
             self.cmd_world_mps = cmd;
         }
@@ -413,6 +419,7 @@ fn run_lockstep(
     let mut last_tick = start;
     let mut now_us = 0;
     let mut summary = RunSummary::default();
+    let mut waited_for_state = false;
     while !stop.load(Ordering::Relaxed) && duration.is_none_or(|d| start.elapsed() < d) {
         companion.window.poll(companion.io.events.as_mut(), now_us)?;
         let Some(tick_us) = companion.io.events.take_tick() else {
@@ -422,7 +429,8 @@ fn run_lockstep(
             }
             let timeout = if summary.steps == 0 { FIRST_TICK_TIMEOUT } else { NEXT_TICK_TIMEOUT };
             if last_tick.elapsed() > timeout {
-                tracing::info!(steps = summary.steps, "no lockstep tick for {timeout:?}: done");
+                let what = if waited_for_state { "with a state " } else { "" };
+                tracing::info!(steps = summary.steps, "no lockstep tick {what}for {timeout:?}: done");
                 break;
             }
             std::thread::sleep(Duration::from_micros(100));
@@ -431,6 +439,18 @@ fn run_lockstep(
         // A repeated or stale tick (a simulator waiting for our first answer) is not a new window.
         if summary.steps > 0 && tick_us <= now_us {
             continue;
+        }
+        // The simulator repeats its first tick until answered: the first window is the first tick
+        // that finds a state (one sent before we bound our socket is lost), as every later one does.
+        if summary.steps == 0 {
+            companion.receive_state(tick_us)?;
+            if companion.tracker.state().is_none() {
+                if !waited_for_state {
+                    tracing::info!(tick_us, "a lockstep tick before any state: waiting for its repeat");
+                    waited_for_state = true;
+                }
+                continue;
+            }
         }
         last_tick = Instant::now();
         now_us = tick_us;

@@ -3,15 +3,24 @@
 //! simulated flight controller — and must fly the same flight as the in-process loop with the same
 //! blob, camera seed and flight controller, which never leaves the process.
 
+use std::io::{BufRead, BufReader};
+use std::net::UdpSocket;
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
 use evpilot_core::blob::Blob;
 use evpilot_core::failsafe::Fault;
-use evpilot_core::flight_log::{self, LogRecord, SetpointKind};
+use evpilot_core::flight_log::{self, FLAG_STATE_VALID, LogRecord, SetpointKind};
+use evpilot_core::wire::{EventRecord, StateDatagram, encode_event_record};
 use evpilot_hil::blob_pilot::BlobPilot;
-use evpilot_hil::closed_loop::fly_msp_events;
+use evpilot_hil::closed_loop::{default_fc, fly_msp_events};
 use evpilot_hil::fc::FcMode;
 use evpilot_hil::link::LinkFaults;
 use evpilot_hil::mav_fc::MavFcMode;
-use evpilot_hil::process::{EventDelay, FcProtocol, ProcessFaults, ProcessRun, ProcessSetup, fly_process};
+use evpilot_hil::process::{
+    EventDelay, FcProtocol, ProcessFaults, ProcessRun, ProcessSetup, companion_config, fly_process,
+};
 use evpilot_sim::forest::Forest;
 use evpilot_sim::observation::{CMD_BODY, HEIGHT, OMEGA_BODY, PREV_ACTION};
 use evpilot_sim::{DoneReason, EnvModel, Scenario, SimConfig, testset};
@@ -236,4 +245,68 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
         p.companion_output
     );
     std::fs::remove_dir_all(&setup.work_dir).unwrap();
+}
+
+/// A first tick can reach the companion before its state socket is bound, the state datagram sent
+/// with it lost. The simulator repeats that tick until answered, and the companion flies its first
+/// window on the first repeat that finds a state, as it flies every later one.
+#[test]
+fn a_first_tick_without_a_state_waits_for_its_repeat() {
+    let model = golden_model();
+    let dir = std::env::temp_dir().join(format!("evpilot-process-nostate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let free_port = || UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let ports = (free_port(), free_port());
+    let (fc, _) = default_fc(&model);
+    let cfg = companion_config(&model, &fc, FcProtocol::Msp, "full", ports, "/nonexistent/fc");
+    std::fs::write(dir.join("companion.toml"), cfg).unwrap();
+    let log = dir.join("flight.evlog");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_evpilot-companion"))
+        .args(["--dry-run", "--config"])
+        .arg(dir.join("companion.toml"))
+        .arg("--blob")
+        .arg(GOLDEN_BLOB)
+        .arg("--log")
+        .arg(&log)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Its sockets are bound once it says it is flying.
+    let stderr = BufReader::new(child.stderr.take().unwrap());
+    let (said, lines) = mpsc::channel();
+    std::thread::spawn(move || stderr.lines().map_while(Result::ok).for_each(|l| drop(said.send(l))));
+    let start = Instant::now();
+    while !lines.recv_timeout(Duration::from_secs(30)).unwrap().contains("flying") {
+        assert!(start.elapsed() < Duration::from_secs(30), "the companion never started");
+    }
+
+    let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let (events_to, state_to) = (format!("127.0.0.1:{}", ports.0), format!("127.0.0.1:{}", ports.1));
+    let state = |t_us: u64| StateDatagram {
+        t_us,
+        pos_world_m: [10.0, 50.0, 3.0],
+        q_world_body: [1.0, 0.0, 0.0, 0.0],
+        vel_world_mps: [0.0; 3],
+        omega_body_rad_s: [0.0; 3],
+    };
+    // A period with no events: an empty datagram, then the tick.
+    let tick = |t_us: u64| {
+        tx.send_to(&[], &events_to).unwrap();
+        tx.send_to(&encode_event_record(&EventRecord::Tick(t_us)), &events_to).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    (0..3).for_each(|_| tick(20_000));
+    for t_us in [20_000, 40_000] {
+        tx.send_to(&state(t_us).encode(), &state_to).unwrap();
+        tick(t_us);
+    }
+    tx.send_to(&encode_event_record(&EventRecord::End), &events_to).unwrap();
+    assert!(child.wait().unwrap().success());
+
+    let bytes = std::fs::read(&log).unwrap();
+    let records: Vec<_> = flight_log::records(&bytes).map(Result::unwrap).collect();
+    let seen: Vec<_> = records.iter().map(|r| (r.t_ms, r.flags & FLAG_STATE_VALID != 0, r.setpoint)).collect();
+    assert_eq!(seen, [(20, true, SetpointKind::Policy), (40, true, SetpointKind::Policy)]);
+    std::fs::remove_dir_all(&dir).unwrap();
 }
