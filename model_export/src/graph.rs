@@ -149,28 +149,44 @@ pub struct GraphState {
     values: Vec<Option<Vec<f32>>>,
 }
 
-/// Calibrated value range of every node.
+/// Calibrated value range of every node, and of each of its channels.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Ranges {
     /// Smallest value seen per node.
     pub lo: Vec<f32>,
     /// Largest value seen per node.
     pub hi: Vec<f32>,
+    /// Smallest value seen per node and channel.
+    pub channel_lo: Vec<Vec<f32>>,
+    /// Largest value seen per node and channel.
+    pub channel_hi: Vec<Vec<f32>>,
 }
 
 impl Ranges {
     /// Empty ranges for `graph`.
     pub fn new(graph: &Graph) -> Self {
-        Self { lo: vec![f32::INFINITY; graph.nodes.len()], hi: vec![f32::NEG_INFINITY; graph.nodes.len()] }
+        let n = graph.nodes.len();
+        let per_channel = |v: f32| graph.nodes.iter().map(|node| vec![v; node.hwc[2]]).collect();
+        Self {
+            lo: vec![f32::INFINITY; n],
+            hi: vec![f32::NEG_INFINITY; n],
+            channel_lo: per_channel(f32::INFINITY),
+            channel_hi: per_channel(f32::NEG_INFINITY),
+        }
     }
 
-    /// Widens the ranges by one step's node values.
+    /// Widens the ranges by one step's node values (HWC, channels innermost).
     pub fn observe(&mut self, values: &[Vec<f32>]) {
-        for ((lo, hi), v) in self.lo.iter_mut().zip(&mut self.hi).zip(values) {
-            for &x in v {
-                *lo = lo.min(x);
-                *hi = hi.max(x);
+        for (id, v) in values.iter().enumerate().take(self.lo.len()) {
+            let (lo, hi) = (&mut self.channel_lo[id], &mut self.channel_hi[id]);
+            for pixel in v.chunks_exact(lo.len().max(1)) {
+                for ((lo, hi), &x) in lo.iter_mut().zip(hi.iter_mut()).zip(pixel) {
+                    *lo = lo.min(x);
+                    *hi = hi.max(x);
+                }
             }
+            self.lo[id] = lo.iter().copied().fold(self.lo[id], f32::min);
+            self.hi[id] = hi.iter().copied().fold(self.hi[id], f32::max);
         }
     }
 

@@ -7,6 +7,7 @@ pub mod graph;
 pub mod lower;
 pub mod onnx;
 pub mod quantize;
+pub mod split;
 pub mod student;
 
 pub use blob_writer::{BlobBuilder, BlobWriteError};

@@ -13,8 +13,9 @@ use std::collections::BTreeMap;
 use safetensors::{Dtype, SafeTensors};
 use thiserror::Error;
 
-use crate::graph::{Graph, GraphError, NodeId};
+use crate::graph::{Graph, GraphError, NodeId, Ranges};
 use crate::quantize::{ActQuant, Activation, fold_batchnorm};
+use crate::split::{ChannelSplit, Expanded};
 
 /// A student that cannot be read or built.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
@@ -38,6 +39,9 @@ pub enum StudentError {
     /// The architecture does not fit together.
     #[error(transparent)]
     Graph(#[from] GraphError),
+    /// A block's channel groups are not a partition of its expanded channels.
+    #[error("block `{0}`: its channel groups do not cover each expanded channel once")]
+    Split(String),
 }
 
 /// The float tensors of a safetensors file (F32 as is, F64 narrowed).
@@ -151,11 +155,34 @@ struct Builder<'a> {
     g: Graph,
     w: &'a Weights,
     eps: f32,
+    split: &'a ChannelSplit,
+    expanded: Vec<Expanded>,
+}
+
+/// Rows `rows` of `w`, a row-major matrix of `n_rows` rows.
+fn take_rows(w: &[f32], n_rows: usize, rows: &[usize]) -> Vec<f32> {
+    let len = w.len() / n_rows.max(1);
+    rows.iter().flat_map(|&r| &w[r * len..(r + 1) * len]).copied().collect()
+}
+
+/// `v` reordered so that element `k` is `v[order[k]]`; as is when `order` is empty.
+fn reordered(v: &[f32], order: &[usize]) -> Vec<f32> {
+    if order.is_empty() { v.to_vec() } else { order.iter().map(|&k| v[k]).collect() }
+}
+
+/// A convolution with its BatchNorm folded in.
+struct Folded {
+    /// PyTorch shape `[out, in / groups, kh, kw]`.
+    shape: Vec<usize>,
+    /// HWC weights `[out][kh][kw][in / groups]`.
+    w: Vec<f32>,
+    /// Bias per output channel.
+    b: Vec<f32>,
 }
 
 impl Builder<'_> {
     /// Conv (no bias) + BatchNorm under `prefix` (`.conv.weight`, `.bn.*`), folded.
-    fn conv_bn(&mut self, x: NodeId, prefix: &str, stride: usize, groups: usize) -> Result<NodeId, StudentError> {
+    fn folded(&self, prefix: &str) -> Result<Folded, StudentError> {
         let (shape, w) = self.w.ranked(&format!("{prefix}.conv.weight"), 4)?;
         let (shape, mut w) = (shape.to_vec(), ohwi(shape, w));
         let bn = |k: &str| self.w.get(&format!("{prefix}.bn.{k}")).map(|(_, d)| d.to_vec());
@@ -169,6 +196,21 @@ impl Builder<'_> {
             });
         }
         fold_batchnorm(&mut w, &mut b, &gamma, &beta, &mean, &var, self.eps);
+        Ok(Folded { shape, w, b })
+    }
+
+    /// Conv + BatchNorm under `prefix`, folded, its input channels taken in `inputs` order (see
+    /// [`reordered`]; one group only when reordered).
+    fn conv_bn(
+        &mut self,
+        x: NodeId,
+        prefix: &str,
+        stride: usize,
+        groups: usize,
+        inputs: &[usize],
+    ) -> Result<NodeId, StudentError> {
+        let Folded { shape, w, b } = self.folded(prefix)?;
+        let w = if inputs.is_empty() { w } else { w.chunks(shape[1]).flat_map(|row| reordered(row, inputs)).collect() };
         let (k, pad) = ([shape[2], shape[3]], [shape[2] / 2, shape[3] / 2]);
         Ok(self.g.conv(x, w, b, k, [stride; 2], pad, groups, false)?)
     }
@@ -181,36 +223,88 @@ impl Builder<'_> {
         Ok(self.g.conv(x, w, b, [shape[2], shape[3]], [1, 1], [shape[2] / 2, shape[3] / 2], 1, false)?)
     }
 
-    /// A linear layer (`.weight [out, in]`, `.bias`) on a `[1, 1, in]` node; a 1×1 conv's weights work too.
-    fn linear(&mut self, x: NodeId, prefix: &str, relu: bool) -> Result<NodeId, StudentError> {
-        let w = self.w.get(&format!("{prefix}.weight"))?.1.to_vec();
-        let b = self.w.get(&format!("{prefix}.bias"))?.1.to_vec();
-        Ok(self.g.fc(x, w, b, relu)?)
+    /// A linear layer (`.weight [out, in]`, `.bias`) on a `[1, 1, in]` node; a 1×1 conv's weights work
+    /// too. Its inputs are taken in `inputs` order and its outputs given in `outputs` order (see
+    /// [`reordered`]).
+    fn linear(
+        &mut self,
+        x: NodeId,
+        prefix: &str,
+        relu: bool,
+        (inputs, outputs): (&[usize], &[usize]),
+    ) -> Result<NodeId, StudentError> {
+        let w = self.w.get(&format!("{prefix}.weight"))?.1;
+        let b = self.w.get(&format!("{prefix}.bias"))?.1;
+        let n_in = w.len() / b.len().max(1);
+        let w: Vec<f32> = w.chunks(n_in.max(1)).flat_map(|row| reordered(row, inputs)).collect();
+        let w = if outputs.is_empty() { w } else { take_rows(&w, b.len(), outputs) };
+        Ok(self.g.fc(x, w, reordered(b, outputs), relu)?)
     }
 
     fn silu(&mut self, x: NodeId) -> Result<NodeId, StudentError> {
         Ok(self.g.act(x, Activation::Silu)?)
     }
 
+    /// The expansion, SiLU and depthwise convolution of block `p` on `x`, once per channel group of
+    /// `groups`, the depthwise outputs concatenated (channels in the groups' order).
+    fn split_expansion(
+        &mut self,
+        x: NodeId,
+        p: &str,
+        stride: usize,
+        groups: &[Vec<usize>],
+    ) -> Result<NodeId, StudentError> {
+        let Folded { shape: eshape, w: ew, b: eb } = self.folded(&format!("{p}.expand"))?;
+        let Folded { shape: dshape, w: dw, b: db } = self.folded(&format!("{p}.depthwise"))?;
+        let mut all = groups.concat();
+        all.sort_unstable();
+        if !all.iter().copied().eq(0..eb.len()) || db.len() != eb.len() {
+            return Err(StudentError::Split(p.into()));
+        }
+        let mut out: Option<NodeId> = None;
+        for g in groups {
+            let pick = |v: &[f32]| reordered(v, g);
+            let (k, pad) = ([eshape[2], eshape[3]], [eshape[2] / 2, eshape[3] / 2]);
+            let e = self.g.conv(x, take_rows(&ew, eb.len(), g), pick(&eb), k, [1, 1], pad, 1, false)?;
+            let s = self.silu(e)?;
+            let (k, pad) = ([dshape[2], dshape[3]], [dshape[2] / 2, dshape[3] / 2]);
+            let d = self.g.conv(s, take_rows(&dw, db.len(), g), pick(&db), k, [stride; 2], pad, g.len(), false)?;
+            out = Some(match out {
+                Some(o) => self.g.concat(o, d)?,
+                None => d,
+            });
+        }
+        out.ok_or_else(|| StudentError::Split(p.into()))
+    }
+
     fn mbconv(&mut self, x: NodeId, blk: &BlockArch) -> Result<NodeId, StudentError> {
         let p = format!("encoder.{}", blk.name);
-        let mut h = x;
-        if blk.expand {
-            let e = self.conv_bn(h, &format!("{p}.expand"), 1, 1)?;
-            h = self.silu(e)?;
-        }
-        let mid = self.g.nodes[h].hwc[2];
-        let d = self.conv_bn(h, &format!("{p}.depthwise"), blk.stride, mid)?;
-        h = self.silu(d)?;
+        let groups = self.split.groups(&blk.name).filter(|_| blk.expand);
+        // The depthwise output's channels: the groups' order (absorbed below), or as trained.
+        let order = groups.map(<[Vec<usize>]>::concat).unwrap_or_default();
+        let d = match groups {
+            Some(groups) => self.split_expansion(x, &p, blk.stride, groups)?,
+            None => {
+                let mut h = x;
+                if blk.expand {
+                    let e = self.conv_bn(h, &format!("{p}.expand"), 1, 1, &[])?;
+                    h = self.silu(e)?;
+                    self.expanded.push(Expanded { block: blk.name.clone(), pre: e, post: h });
+                }
+                let mid = self.g.nodes[h].hwc[2];
+                self.conv_bn(h, &format!("{p}.depthwise"), blk.stride, mid, &[])?
+            }
+        };
+        let mut h = self.silu(d)?;
         if blk.squeeze_excite {
             let pooled = self.g.global_avg_pool(h)?;
-            let r = self.linear(pooled, &format!("{p}.se_reduce"), false)?;
+            let r = self.linear(pooled, &format!("{p}.se_reduce"), false, (&order, &[]))?;
             let r = self.silu(r)?;
-            let e = self.linear(r, &format!("{p}.se_expand"), false)?;
+            let e = self.linear(r, &format!("{p}.se_expand"), false, (&[], &order))?;
             let gate = self.g.act(e, Activation::Sigmoid)?;
             h = self.g.mul(h, gate)?;
         }
-        let out = self.conv_bn(h, &format!("{p}.project"), 1, 1)?;
+        let out = self.conv_bn(h, &format!("{p}.project"), 1, 1, &order)?;
         Ok(if blk.residual { self.g.add(out, x)? } else { out })
     }
 
@@ -279,15 +373,29 @@ impl Builder<'_> {
     }
 }
 
-/// The deployed student (see the module docs) from its weights and architecture.
-pub fn student_graph(weights: &Weights, arch: &StudentArch) -> Result<Graph, StudentError> {
-    let mut s = Builder { g: Graph::default(), w: weights, eps: arch.bn_eps };
+/// The deployed student's graph, and the blocks whose expanded tensors are one group in it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StudentGraph {
+    /// The float network.
+    pub graph: Graph,
+    /// Blocks with an expansion built as one group.
+    pub expanded: Vec<Expanded>,
+}
+
+/// The deployed student (see the module docs) from its weights and architecture, the expanded
+/// tensors of the blocks `split` names built per channel group (the same function).
+pub fn student_graph(
+    weights: &Weights,
+    arch: &StudentArch,
+    split: &ChannelSplit,
+) -> Result<StudentGraph, StudentError> {
+    let mut s = Builder { g: Graph::default(), w: weights, eps: arch.bn_eps, split, expanded: Vec::new() };
     let clip = f32::from(arch.event_clip.max(1));
     let x = s.g.input(0, arch.events_hwc, vec![(0.0, 1.0 / clip, 1.0)])?;
     // Counts 0..=clip land on exact int8 steps: c / clip · (clip · k) − 128 with k = ⌊255 / clip⌋.
     let steps = clip * (255.0 / clip).floor().max(1.0);
     s.g.fix_quant(x, ActQuant { scale: 1.0 / steps, zero_point: -128 });
-    let stem = s.conv_bn(x, "encoder.stem", 2, 1)?;
+    let stem = s.conv_bn(x, "encoder.stem", 2, 1, &[])?;
     let mut h = s.silu(stem)?;
     for blk in &arch.blocks {
         h = s.mbconv(h, blk)?;
@@ -295,17 +403,37 @@ pub fn student_graph(weights: &Weights, arch: &StudentArch) -> Result<Graph, Stu
             h = s.conv_gru(h, &format!("encoder.{gru}"))?;
         }
     }
+    let as_is: (&[usize], &[usize]) = (&[], &[]);
     let pooled = s.g.global_avg_pool(h)?;
-    let p1 = s.linear(pooled, "encoder.proj1", true)?;
-    let features = s.linear(p1, "encoder.proj2", false)?;
+    let p1 = s.linear(pooled, "encoder.proj1", true, as_is)?;
+    let features = s.linear(p1, "encoder.proj2", false, as_is)?;
     let v = s.g.input(1, [1, 1, arch.vector_norm.len()], arch.vector_norm.clone())?;
     let vf = s.vector_layers(v)?;
     let fused_in = s.g.concat(features, vf)?;
-    let fused = s.linear(fused_in, "decoder.fusion", true)?;
-    let hidden = s.linear(fused, "decoder.head1", true)?;
-    let head = s.linear(hidden, "decoder.head2", false)?;
+    let fused = s.linear(fused_in, "decoder.fusion", true, as_is)?;
+    let hidden = s.linear(fused, "decoder.head1", true, as_is)?;
+    let head = s.linear(hidden, "decoder.head2", false, as_is)?;
     s.g.output = s.g.act(head, Activation::Tanh)?;
-    Ok(s.g)
+    Ok(StudentGraph { graph: s.g, expanded: s.expanded })
+}
+
+/// The student's graph for the blob and its calibrated ranges: built as trained and calibrated by
+/// `calibrate`, then, if those ranges call for channel groups ([`ChannelSplit`]), rebuilt with them
+/// and calibrated again.
+pub fn calibrated_student_graph<E: From<StudentError>>(
+    weights: &Weights,
+    arch: &StudentArch,
+    mut calibrate: impl FnMut(&Graph) -> Result<Ranges, E>,
+) -> Result<(Graph, Ranges, ChannelSplit), E> {
+    let plain = student_graph(weights, arch, &ChannelSplit::default())?;
+    let ranges = calibrate(&plain.graph)?;
+    let split = ChannelSplit::from_ranges(&plain.expanded, &ranges);
+    if split == ChannelSplit::default() {
+        return Ok((plain.graph, ranges, split));
+    }
+    let graph = student_graph(weights, arch, &split)?.graph;
+    let ranges = calibrate(&graph)?;
+    Ok((graph, ranges, split))
 }
 
 /// FNV-1a 64 of `bytes`: the model hash a blob records for the checkpoint it came from.
@@ -346,7 +474,7 @@ mod tests {
             vector_norm: vec![(0.0, 1.0, 10.0); 7],
             bn_eps: 1e-5,
         };
-        let err = student_graph(&Weights::default(), &arch).unwrap_err();
+        let err = student_graph(&Weights::default(), &arch, &ChannelSplit::default()).unwrap_err();
         assert_eq!(err, StudentError::Missing("encoder.stem.conv.weight".into()));
         assert!(matches!(Weights::from_safetensors(b"garbage"), Err(StudentError::Format(_))));
     }

@@ -13,7 +13,8 @@ use clap::Args;
 use evpilot_core::blob::Blob;
 use evpilot_core::policy::Policy;
 use evpilot_export::graph::{Graph, Ranges};
-use evpilot_export::student::{Weights, student_graph};
+use evpilot_export::split::ChannelSplit;
+use evpilot_export::student::{Weights, calibrated_student_graph, student_graph};
 use evpilot_learn::dataset::shapes_of;
 use evpilot_learn::normalize::RunningNorm;
 use evpilot_learn::student_model::{MapScales, Student, StudentShapes};
@@ -69,8 +70,8 @@ fn synthetic_steps(hwc: [usize; 3], obs_dim: usize, n: usize, seed: u64) -> Vec<
         .collect()
 }
 
-/// The student of `cfg` (fresh, or `checkpoint`) and its float graph.
-fn student(cfg: &PipelineConfig, checkpoint: Option<&Path>, scratch: &Path) -> Result<(Student, Graph)> {
+/// The student of `cfg` (fresh, or `checkpoint`) and its weights.
+fn student(cfg: &PipelineConfig, checkpoint: Option<&Path>, scratch: &Path) -> Result<(Student, Weights)> {
     let path = match checkpoint {
         Some(p) => p.to_path_buf(),
         None => {
@@ -92,8 +93,7 @@ fn student(cfg: &PipelineConfig, checkpoint: Option<&Path>, scratch: &Path) -> R
     };
     let student = Student::load(&path, tch::Device::Cpu)?;
     let weights = Weights::from_safetensors(&std::fs::read(&path)?)?;
-    let graph = student_graph(&weights, &student_arch(&student))?;
-    Ok((student, graph))
+    Ok((student, weights))
 }
 
 /// Pins this process (and the threads it starts later) to CPU 0.
@@ -119,15 +119,20 @@ pub fn infer(args: &BenchInferArgs) -> Result<()> {
     println!("evpilot bench infer: one policy step, 1 thread on CPU 0, {} timed steps per network", args.steps);
     for path in &args.configs {
         let cfg = PipelineConfig::load(path)?;
-        let (student, graph) = student(&cfg, args.checkpoint.as_deref(), &scratch)?;
+        let (student, weights) = student(&cfg, args.checkpoint.as_deref(), &scratch)?;
         let hwc = student.shapes.events_hwc;
         let steps = synthetic_steps(hwc, student.shapes.obs_dim, args.steps + args.steps / 10, cfg.seed);
-        let mut ranges = Ranges::new(&graph);
-        let mut state = graph.initial_state();
-        for (counts, obs) in steps.iter().take(16) {
-            let events: Vec<f32> = counts.iter().map(|&c| f32::from(c)).collect();
-            ranges.observe(&graph.run(&[&events, &student.deployed_vector(obs)], &mut state)?);
-        }
+        let calibrate = |graph: &Graph| -> Result<Ranges> {
+            let mut ranges = Ranges::new(graph);
+            let mut state = graph.initial_state();
+            for (counts, obs) in steps.iter().take(16) {
+                let events: Vec<f32> = counts.iter().map(|&c| f32::from(c)).collect();
+                ranges.observe(&graph.run(&[&events, &student.deployed_vector(obs)], &mut state)?);
+            }
+            Ok(ranges)
+        };
+        let arch = student_arch(&student);
+        let (graph, ranges, _) = calibrated_student_graph(&weights, &arch, calibrate)?;
         let bytes = evpilot_export::lower::lower(&graph, &ranges, 0)?;
         let blob = Blob::parse(&bytes).map_err(|e| anyhow::anyhow!("blob: {e:?}"))?;
         let (macs, arena_len) = (blob.macs(), blob.arena_len);
@@ -149,7 +154,9 @@ pub fn infer(args: &BenchInferArgs) -> Result<()> {
         let profile_inputs = args.per_op.then(|| (scratch_q.clone(), vec![0i8; policy.vector_len()]));
 
         let onnx_path = scratch.join(format!("{}.onnx", cfg.name));
-        std::fs::write(&onnx_path, evpilot_export::onnx::to_onnx(&graph, &cfg.name, Default::default())?)?;
+        // The float network as `evpilot export --onnx` writes it (without the blob's channel groups).
+        let plain = student_graph(&weights, &arch, &ChannelSplit::default())?.graph;
+        std::fs::write(&onnx_path, evpilot_export::onnx::to_onnx(&plain, &cfg.name, Default::default())?)?;
         let ort = Command::new("taskset")
             .args(["-c", "0", "python3", "-c", ORT_BENCH, &onnx_path.display().to_string(), &args.steps.to_string()])
             .output()

@@ -4,7 +4,7 @@
 //! float-vs-fixed action error on held-out episodes, each walked from its start through the deployed
 //! step (`evpilot_core::policy`) so the ConvGRU state is exercised as in flight.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -14,7 +14,8 @@ use evpilot_export::graph::{Graph, Ranges};
 use evpilot_export::lower::node_quants;
 use evpilot_export::onnx::Precision;
 use evpilot_export::quantize::ActQuant;
-use evpilot_export::student::{BlockArch, StudentArch, Weights, fnv1a64, student_graph};
+use evpilot_export::split::ChannelSplit;
+use evpilot_export::student::{BlockArch, StudentArch, Weights, calibrated_student_graph, fnv1a64, student_graph};
 use evpilot_learn::dataset::Dataset;
 use evpilot_learn::event_pilot::EventPilot;
 use evpilot_learn::offline;
@@ -109,6 +110,10 @@ pub struct ExportReport {
     pub float_teacher_mse: f64,
     /// Action MSE to the teacher's labels: the blob.
     pub fixed_teacher_mse: f64,
+    /// MBConv blocks whose expanded tensors the blob holds in several int8 grids: groups per block
+    /// (`evpilot_export::split`).
+    #[serde(default)]
+    pub channel_groups: BTreeMap<String, usize>,
     /// With `--sensitivity`: per op kind, the action error vs the float graph when only that kind's
     /// outputs are rounded to their int8 grid.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -335,9 +340,11 @@ pub fn export(
     let mut pilot = EventPilot::load(checkpoint)?;
     let student = pilot.student();
     let weights = Weights::from_safetensors(&bytes).with_context(|| checkpoint.display().to_string())?;
-    let graph = student_graph(&weights, &student_arch(student))
-        .with_context(|| format!("building the export graph of {}", checkpoint.display()))?;
+    let arch = student_arch(student);
     if let Some((path, precision)) = onnx {
+        let graph = student_graph(&weights, &arch, &ChannelSplit::default())
+            .with_context(|| format!("building the export graph of {}", checkpoint.display()))?
+            .graph;
         let name = checkpoint.file_stem().map_or("student".into(), |s| s.to_string_lossy().into_owned());
         write_atomic(path, &evpilot_export::onnx::to_onnx(&graph, &name, precision)?)?;
     }
@@ -352,7 +359,8 @@ pub fn export(
     }
     let (train, hold) = offline::split(ds.manifest.shards.len(), cfg.offline.holdout_fraction);
     let calib = Episodes::load(&ds, &train[..calibration_shards.min(train.len())])?;
-    let ranges = calibrate(&graph, student, &calib)?;
+    let (graph, ranges, split) = calibrated_student_graph(&weights, &arch, |g| calibrate(g, student, &calib))
+        .with_context(|| format!("building the export graph of {}", checkpoint.display()))?;
     let hash = fnv1a64(&bytes);
     let blob_bytes = evpilot_export::lower::lower(&graph, &ranges, hash)?;
     let blob = Blob::parse(&blob_bytes).map_err(|e| anyhow::anyhow!("the written blob does not parse: {e:?}"))?;
@@ -375,6 +383,7 @@ pub fn export(
         fixed_vs_float: ActionError::of(&fixed, &float),
         float_teacher_mse: ActionError::of(&float, &teacher).mse,
         fixed_teacher_mse: ActionError::of(&fixed, &teacher).mse,
+        channel_groups: split.group_counts().map(|(b, n)| (b.to_owned(), n)).collect(),
         sensitivity,
     };
     write_atomic(out, &blob_bytes)?;
@@ -453,6 +462,10 @@ fn report_text(r: &ExportReport, out: &Path) -> String {
         for k in &r.sensitivity {
             sens.push_str(&format!("  {:>10} ({:>3} nodes): {}\n", k.kind, k.nodes, e(&k.error)));
         }
+    }
+    if !r.channel_groups.is_empty() {
+        let blocks: Vec<String> = r.channel_groups.iter().map(|(b, n)| format!("{b} {n}")).collect();
+        sens.push_str(&format!("expanded tensors in channel groups: {}\n", blocks.join(", ")));
     }
     sens + &format!(
         "wrote {} ({} bytes; arena {} bytes; {} ops; {:.2} M MACs per step)\n\
@@ -566,7 +579,7 @@ mod tests {
         saved_student(&path);
         let mut pilot = EventPilot::load(&path).unwrap();
         let weights = Weights::from_safetensors(&std::fs::read(&path).unwrap()).unwrap();
-        let graph = student_graph(&weights, &student_arch(pilot.student())).unwrap();
+        let graph = student_graph(&weights, &student_arch(pilot.student()), &ChannelSplit::default()).unwrap().graph;
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let episodes: Vec<Vec<(Vec<u16>, Vec<f32>)>> =
             (0..3).map(|_| (0..8).map(|_| random_step(&mut rng)).collect()).collect();
@@ -659,6 +672,53 @@ mod tests {
             std::fs::read_to_string(&text_path).unwrap() == golden,
             "the deployed step no longer gives the golden actions"
         );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Building the expanded tensors per channel group is a reparametrisation: the same network on
+    /// the same recurrent episodes (groups interleaved, so every weight that follows is reordered).
+    #[test]
+    fn channel_groups_leave_the_network_as_it_was() {
+        let dir = std::env::temp_dir().join(format!("evpilot-export-split-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("student.safetensors");
+        saved_student(&path);
+        let pilot = EventPilot::load(&path).unwrap();
+        let weights = Weights::from_safetensors(&std::fs::read(&path).unwrap()).unwrap();
+        let arch = student_arch(pilot.student());
+        let plain = student_graph(&weights, &arch, &ChannelSplit::default()).unwrap();
+        assert!(!plain.expanded.is_empty(), "the tiny student has expansions");
+        // Channel c of every expansion in group c mod 3.
+        let interleaved = |e: &evpilot_export::split::Expanded| {
+            let c = plain.graph.nodes[e.pre].hwc[2];
+            (e.block.clone(), (0..3).map(|g| (g..c).step_by(3).collect()).collect())
+        };
+        let split = ChannelSplit::from_groups(plain.expanded.iter().map(interleaved).collect());
+        let graph = student_graph(&weights, &arch, &split).unwrap().graph;
+        let more = graph.nodes.len() - plain.graph.nodes.len();
+        assert_eq!(more, plain.expanded.len() * 8, "two more expansions, SiLUs, depthwise and concats per block");
+
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let events = |c: &[u16]| c.iter().map(|&v| f32::from(v)).collect::<Vec<f32>>();
+        let mut worst = 0.0f32;
+        for _ in 0..3 {
+            let (mut a, mut b) = (plain.graph.initial_state(), graph.initial_state());
+            for _ in 0..8 {
+                let (counts, obs) = random_step(&mut rng);
+                let inputs = [&events(&counts)[..], &pilot.student().deployed_vector(&obs)];
+                let want = &plain.graph.run(&inputs, &mut a).unwrap()[plain.graph.output];
+                let got = &graph.run(&inputs, &mut b).unwrap()[graph.output];
+                worst = got.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
+            }
+        }
+        // Float rounding only (sums in another order); a misplaced channel moves actions by ~0.1.
+        assert!(worst < 1e-5, "split vs plain {worst}");
+
+        // Groups that miss a channel are refused.
+        let mut bad = interleaved(&plain.expanded[0]);
+        bad.1[0].pop();
+        let err = student_graph(&weights, &arch, &ChannelSplit::from_groups([bad].into())).unwrap_err();
+        assert!(matches!(err, evpilot_export::student::StudentError::Split(_)), "{err}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
