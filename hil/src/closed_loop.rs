@@ -1,6 +1,6 @@
 //! The in-process closed loop: simulator → policy → CTBR → Betaflight RC channels → `MSP_SET_RAW_RC`
-//! bytes → faulty link → simulated flight controller → the simulator's motors, one control period at a
-//! time; or over MAVLink ([`fly_mavlink`]: `SET_ATTITUDE_TARGET` to the PX4-style FC of
+//! bytes → faulty link → simulated flight controller → its rate PID and mixer → the simulator's
+//! motors, one control period at a time; or over MAVLink ([`fly_mavlink`]: `SET_ATTITUDE_TARGET` to the PX4-style FC of
 //! [`crate::mav_fc`]). The policy is a state policy ([`fly_msp`], e.g. the scripted controller) or an event policy
 //! ([`fly_msp_events`]: the event camera renders every step just flown, as on the aircraft, and the
 //! policy sees that step's event stack — the fixed-point blob of [`crate::blob_pilot`], or a float
@@ -13,6 +13,7 @@ use evpilot_core::msp::{self, Version};
 use evpilot_core::rc::{ActualRates, RcMapper, ThrottleMap};
 use evpilot_core::{ActionScaling, CtbrCommand};
 use evpilot_sim::dynamics::{Ctbr, QuadState};
+use evpilot_sim::env::StepOutcome;
 use evpilot_sim::events::camera_rig::EventCamera;
 use evpilot_sim::trajectory::Sample;
 use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario, SimError};
@@ -21,10 +22,11 @@ use crate::HilError;
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::link::{Link, LinkFaults};
 use crate::mav_fc::{MavFcConfig, MavFcMode, SimulatedMavFc};
+use crate::rate_pid::{InnerLoop, RatePidGains};
 
 /// Flight-controller and mapper settings matching the simulated platform: linear ACTUAL rates at
 /// 670 °/s, thrust linear in throttle up to the platform's maximum, Betaflight's 150 ms signal loss
-/// and a 1.5 s stage 1 at 90 % of hover thrust.
+/// and a 1.5 s stage 1 at 90 % of hover thrust, and the rate PID of the simulator's own controller.
 pub fn default_fc(model: &EnvModel) -> (FcConfig, RcMapper) {
     let q = &model.cfg.quad;
     let throttle = ThrottleMap {
@@ -44,6 +46,7 @@ pub fn default_fc(model: &EnvModel) -> (FcConfig, RcMapper) {
         failsafe_delay_ms: 1500,
         failsafe_throttle_us: (1050.0 + 950.0 * 0.9 * hover_fraction).round() as u16,
         level_gain_per_s: 6.0,
+        pid: RatePidGains::of_simulator(&model.quad),
     };
     (cfg, mapper)
 }
@@ -72,6 +75,34 @@ pub(crate) fn applied_action(scaling: &ActionScaling, out: &Ctbr<f64>) -> Result
         rate_rad_s: [out.rate_body_rad_s.x as f32, out.rate_body_rad_s.y as f32, out.rate_body_rad_s.z as f32],
     };
     scaling.action(&applied).map_err(|source| SimError::NonFiniteAction { env: 0, source })
+}
+
+/// One control period of `env` flown by the flight controller's inner loop `fc` (its rotor speeds
+/// every substep): `applied` is the normalised action the FC's setpoint amounts to, and the loop flies
+/// that action's command (the setpoint at the action's single precision).
+/// With `substeps`, the state after each substep is appended.
+pub(crate) fn fly_period(
+    env: &mut Env,
+    model: &EnvModel,
+    applied: [f32; 4],
+    fc: &mut dyn InnerLoop,
+    substeps: Option<&mut Vec<QuadState<f64>>>,
+) -> Result<StepOutcome, SimError> {
+    let cmd = model.command(applied, 0)?;
+    let mut starts = substeps;
+    let recorded = starts.as_ref().map_or(0, |v| v.len());
+    let step = env.step_rotors(applied, |quad| {
+        if let Some(v) = starts.as_mut() {
+            v.push(*quad);
+        }
+        Ok::<_, SimError>(fc.rotors_rad_s(&model.quad, &cmd, quad))
+    })?;
+    // Each substep's start was recorded; the camera wants each one's end.
+    if let Some(v) = starts {
+        v.remove(recorded);
+        v.push(*env.quad());
+    }
+    Ok(step)
 }
 
 /// The companion-to-FC side of one flight: action → CTBR → RC µs → MSP frame → link → simulated FC.
@@ -123,6 +154,9 @@ trait Chain {
         action: [f32; 4],
         quad: &QuadState<f64>,
     ) -> Result<[f32; 4], SimError>;
+
+    /// The flight controller's inner loop, which flies the period after [`Chain::apply`].
+    fn inner_loop(&mut self) -> &mut dyn InnerLoop;
 }
 
 impl Chain for MspChain {
@@ -144,6 +178,10 @@ impl Chain for MspChain {
         self.fc_modes.push(self.fc.mode());
         applied_action(scaling, &out)
     }
+
+    fn inner_loop(&mut self) -> &mut dyn InnerLoop {
+        &mut self.fc
+    }
 }
 
 /// Flies `scenario` with the state policy `policy` through `chain`.
@@ -159,7 +197,7 @@ fn fly_chain(
     for k in 0u32.. {
         let action = policy.act(&env);
         let a = chain.apply(model, k, action, env.quad())?;
-        let step = env.step(a)?;
+        let step = fly_period(&mut env, model, a, chain.inner_loop(), None)?;
         samples.push(Sample::of(env.time_s(), env.quad(), a, step.reward));
         if step.done.is_some() {
             break;
@@ -192,6 +230,7 @@ pub fn default_mav_fc(model: &EnvModel) -> MavFcConfig {
         offboard_loss_ms: 1000,
         land_thrust_mps2: 0.9 * q.gravity_mps2,
         level_gain_per_s: 6.0,
+        pid: RatePidGains::of_simulator(q),
     }
 }
 
@@ -242,6 +281,10 @@ impl Chain for MavChain {
         let out = self.fc.update(now_ms, quad);
         self.modes.push(self.fc.mode());
         applied_action(scaling, &out)
+    }
+
+    fn inner_loop(&mut self) -> &mut dyn InnerLoop {
+        &mut self.fc
     }
 }
 
@@ -301,7 +344,7 @@ pub fn fly_msp_events(
         let a = chain.apply(model, k, action, env.quad())?;
         let before = *env.quad();
         substeps.clear();
-        let step = env.step_recording(a, &mut substeps)?;
+        let step = fly_period(&mut env, model, a, &mut chain.fc, Some(&mut substeps))?;
         samples.push(Sample::of(env.time_s(), env.quad(), a, step.reward));
         if step.done.is_some() {
             break;

@@ -7,13 +7,17 @@
 //! - **Sticks → setpoints:** Betaflight's ACTUAL rates curve (`evpilot_core::rc::ActualRates`) with
 //!   the yaw stick negated; in angle mode, a proportional self-level on roll and pitch.
 //! - **Throttle → thrust:** the motor command `u` from the throttle channel and the thrust model of
-//!   `evpilot_core::rc::ThrottleMap`. The rate PID, mixer and motors are the simulator's own low-level
-//!   controller and rotor model, which the resulting CTBR command drives.
+//!   `evpilot_core::rc::ThrottleMap`.
+//! - **Rate PID and mixer:** every dynamics substep, [`crate::rate_pid`] turns the period's rate
+//!   setpoint and the gyro into rotor speeds for the simulator's motors (gains in [`FcConfig::pid`]);
+//!   with the motors off (disarmed, or zero thrust and rates), its integral is cleared.
 
 use evpilot_core::msp::{self, Decoder, MAX_RC_CHANNELS, MSP_SET_RAW_RC};
 use evpilot_core::rc::{ActualRates, Channel, ThrottleMap, deflection_of_us};
-use evpilot_sim::dynamics::{Ctbr, QuadState};
+use evpilot_sim::dynamics::{Ctbr, QuadModel, QuadState};
 use evpilot_sim::math::Vec3;
+
+use crate::rate_pid::{InnerLoop, RatePid, RatePidGains};
 
 /// Parameters of the simulated flight controller.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -32,6 +36,8 @@ pub struct FcConfig {
     pub failsafe_throttle_us: u16,
     /// Self-level gain in angle mode, 1/s.
     pub level_gain_per_s: f64,
+    /// The rate PID's gains.
+    pub pid: RatePidGains,
 }
 
 /// Receiver and failsafe state.
@@ -55,6 +61,7 @@ pub struct SimulatedFc {
     last_frame_ms: Option<u32>,
     mode: FcMode,
     stage1_since_ms: u32,
+    rate: RatePid,
 }
 
 impl SimulatedFc {
@@ -67,6 +74,7 @@ impl SimulatedFc {
             last_frame_ms: None,
             mode: FcMode::WaitingForRx,
             stage1_since_ms: 0,
+            rate: RatePid::new(cfg.pid),
         }
     }
 
@@ -104,8 +112,20 @@ impl SimulatedFc {
         self.cfg.order.iter().position(|&c| c == which).map_or(1500, |i| self.channels[i])
     }
 
-    /// The command the flight controller applies at `now_ms` to a vehicle in state `quad`.
+    /// Motors at their minimum.
+    const OFF: Ctbr<f64> = Ctbr { thrust_mps2: 0.0, rate_body_rad_s: Vec3 { x: 0.0, y: 0.0, z: 0.0 } };
+
+    /// The command the flight controller applies from `now_ms` on to a vehicle in state `quad`: the
+    /// setpoint its rate loop flies for the period ([`InnerLoop`]).
     pub fn update(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Ctbr<f64> {
+        let out = self.setpoint_at(now_ms, quad);
+        if out == Self::OFF {
+            self.rate.reset();
+        }
+        out
+    }
+
+    fn setpoint_at(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Ctbr<f64> {
         let fresh = self.last_frame_ms.is_some_and(|t| now_ms.saturating_sub(t) <= self.cfg.rx_loss_ms);
         self.mode = match (self.mode, fresh) {
             (FcMode::WaitingForRx, true) | (FcMode::Rc, true) | (FcMode::FailsafeStage1, true) => FcMode::Rc,
@@ -123,9 +143,9 @@ impl SimulatedFc {
         };
         let high = |us: u16| us > 1700;
         match self.mode {
-            FcMode::WaitingForRx | FcMode::FailsafeStage2 => self.off(),
+            FcMode::WaitingForRx | FcMode::FailsafeStage2 => Self::OFF,
             FcMode::FailsafeStage1 => self.level(quad, self.cfg.failsafe_throttle_us),
-            FcMode::Rc if !high(self.channel(Channel::Arm)) => self.off(),
+            FcMode::Rc if !high(self.channel(Channel::Arm)) => Self::OFF,
             FcMode::Rc if high(self.channel(Channel::Angle)) => self.level(quad, self.channel(Channel::Throttle)),
             FcMode::Rc => {
                 let r = &self.cfg.rates;
@@ -142,10 +162,6 @@ impl SimulatedFc {
         }
     }
 
-    fn off(&self) -> Ctbr<f64> {
-        Ctbr { thrust_mps2: 0.0, rate_body_rad_s: Vec3::default() }
-    }
-
     fn thrust_mps2(&self, throttle_us: u16) -> f64 {
         f64::from(self.cfg.throttle.thrust_mps2(throttle_us))
     }
@@ -157,5 +173,11 @@ impl SimulatedFc {
         let err = Vec3::new(0.0, 0.0, 1.0).cross(up_body);
         let k = self.cfg.level_gain_per_s;
         Ctbr { thrust_mps2: self.thrust_mps2(throttle_us), rate_body_rad_s: Vec3::new(k * err.x, k * err.y, 0.0) }
+    }
+}
+
+impl InnerLoop for SimulatedFc {
+    fn rotors_rad_s(&mut self, model: &QuadModel, cmd: &Ctbr<f64>, quad: &QuadState<f64>) -> [f64; 4] {
+        self.rate.rotors_rad_s(model, cmd, quad, model.substep_s)
     }
 }

@@ -10,6 +10,7 @@ pub mod fc;
 pub mod link;
 pub mod mav_fc;
 pub mod process;
+pub mod rate_pid;
 pub mod sitl;
 pub mod sitl_bridge;
 pub mod sitl_fc;

@@ -9,10 +9,15 @@
 //!   level attitude at `land_thrust_mps2` (latched, as PX4's land failsafe).
 //! - **Attitude setpoints:** body rates that turn the thrust axis onto the setpoint's (proportional,
 //!   `level_gain_per_s`); yaw is held.
+//! - **Rate controller and mixer:** every dynamics substep, [`crate::rate_pid`] turns the period's
+//!   rate setpoint and the gyro into rotor speeds (gains in [`MavFcConfig::pid`]); with the motors off,
+//!   its integral is cleared.
 
 use evpilot_core::mav::{MavDecoder, MavMessage, MavStats};
-use evpilot_sim::dynamics::{Ctbr, QuadState};
+use evpilot_sim::dynamics::{Ctbr, QuadModel, QuadState};
 use evpilot_sim::math::{Quat, Vec3};
+
+use crate::rate_pid::{InnerLoop, RatePid, RatePidGains};
 
 /// `SET_ATTITUDE_TARGET.type_mask`: attitude ignored.
 const MASK_ATTITUDE_IGNORE: u8 = 128;
@@ -34,6 +39,8 @@ pub struct MavFcConfig {
     pub land_thrust_mps2: f64,
     /// Attitude gain, 1/s.
     pub level_gain_per_s: f64,
+    /// The rate controller's gains.
+    pub pid: RatePidGains,
 }
 
 /// What the flight controller is doing.
@@ -64,6 +71,7 @@ pub struct SimulatedMavFc {
     disarm: bool,
     mode: MavFcMode,
     commands: u32,
+    rate: RatePid,
 }
 
 impl SimulatedMavFc {
@@ -77,6 +85,7 @@ impl SimulatedMavFc {
             disarm: false,
             mode: MavFcMode::WaitingForSetpoints,
             commands: 0,
+            rate: RatePid::new(cfg.pid),
         }
     }
 
@@ -136,6 +145,17 @@ impl SimulatedMavFc {
 
     /// The command the flight controller applies at `now_ms` to a vehicle in state `quad`.
     pub fn update(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Ctbr<f64> {
+        let out = self.setpoint_at(now_ms, quad);
+        if out == Self::OFF {
+            self.rate.reset();
+        }
+        out
+    }
+
+    /// Motors at their minimum.
+    const OFF: Ctbr<f64> = Ctbr { thrust_mps2: 0.0, rate_body_rad_s: Vec3 { x: 0.0, y: 0.0, z: 0.0 } };
+
+    fn setpoint_at(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Ctbr<f64> {
         let fresh = self.last_setpoint_ms.is_some_and(|t| now_ms.saturating_sub(t) <= self.cfg.offboard_loss_ms);
         self.mode = match self.mode {
             _ if self.disarm => MavFcMode::Disarmed,
@@ -145,9 +165,7 @@ impl SimulatedMavFc {
         };
         let up = Vec3::new(0.0, 0.0, 1.0);
         match (self.mode, self.setpoint) {
-            (MavFcMode::WaitingForSetpoints | MavFcMode::Disarmed, _) | (MavFcMode::Offboard, None) => {
-                Ctbr { thrust_mps2: 0.0, rate_body_rad_s: Vec3::default() }
-            }
+            (MavFcMode::WaitingForSetpoints | MavFcMode::Disarmed, _) | (MavFcMode::Offboard, None) => Self::OFF,
             (MavFcMode::Land, _) => {
                 Ctbr { thrust_mps2: self.cfg.land_thrust_mps2, rate_body_rad_s: self.align(quad, up) }
             }
@@ -160,5 +178,11 @@ impl SimulatedMavFc {
                 Ctbr { thrust_mps2, rate_body_rad_s: self.align(quad, q_world.rotate(up)) }
             }
         }
+    }
+}
+
+impl InnerLoop for SimulatedMavFc {
+    fn rotors_rad_s(&mut self, model: &QuadModel, cmd: &Ctbr<f64>, quad: &QuadState<f64>) -> [f64; 4] {
+        self.rate.rotors_rad_s(model, cmd, quad, model.substep_s)
     }
 }

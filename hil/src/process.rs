@@ -34,9 +34,10 @@ use rand_chacha::ChaCha8Rng;
 use serialport::{SerialPort, TTYPort};
 
 use crate::HilError;
-use crate::closed_loop::{ClosedLoopRun, applied_action, default_fc, default_mav_fc};
+use crate::closed_loop::{ClosedLoopRun, applied_action, default_fc, default_mav_fc, fly_period};
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::mav_fc::{MavFcMode, SimulatedMavFc};
+use crate::rate_pid::InnerLoop;
 use mavlink::dialects::common::{
     ATTITUDE_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavModeFlag, MavState, MavType,
 };
@@ -231,9 +232,9 @@ impl Drop for Companion {
 /// The flight controller's end of the PTY: Betaflight over MSP, or PX4 over MAVLink.
 enum FcSide {
     /// Acknowledges every `SET_RAW_RC`.
-    Msp { fc: SimulatedFc, ack: [u8; 16], ack_len: usize },
+    Msp { fc: Box<SimulatedFc>, ack: [u8; 16], ack_len: usize },
     /// Streams its state (`ATTITUDE`, `LOCAL_POSITION_NED`) every step and a 1 Hz heartbeat.
-    Mavlink { fc: Box<SimulatedMavFc>, endpoint: MavEndpoint, frame: [u8; MAX_FRAME_LEN], next_heartbeat_ms: u32 },
+    Mavlink { fc: Box<SimulatedMavFc>, endpoint: MavEndpoint, frame: Box<[u8; MAX_FRAME_LEN]>, next_heartbeat_ms: u32 },
 }
 
 struct FcPort {
@@ -283,6 +284,14 @@ impl FcPort {
         }
     }
 
+    /// The FC's rate loop, which flies the period after [`FcPort::update`].
+    fn inner_loop(&mut self) -> &mut dyn InnerLoop {
+        match &mut self.side {
+            FcSide::Msp { fc, .. } => fc.as_mut(),
+            FcSide::Mavlink { fc, .. } => fc.as_mut(),
+        }
+    }
+
     /// MAVLink: the vehicle's state as the FC streams it (and its heartbeat once a second), at `now_ms`.
     fn send_state(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Result<(), HilError> {
         let FcSide::Mavlink { endpoint, frame, next_heartbeat_ms, .. } = &mut self.side else { return Ok(()) };
@@ -292,7 +301,7 @@ impl FcPort {
             messages.push(px4_heartbeat());
         }
         for m in &messages {
-            let n = endpoint.write(m, frame).map_err(|e| HilError::Process(format!("MAVLink: {e}")))?;
+            let n = endpoint.write(m, frame.as_mut_slice()).map_err(|e| HilError::Process(format!("MAVLink: {e}")))?;
             // The companion may not have opened its end yet: then this state is lost, as on a cold wire.
             let _ = self.port.write_all(&frame[..n]);
         }
@@ -402,12 +411,12 @@ pub fn fly_process(
                 payload: &[],
             };
             let ack_len = ack_frame.encode(&mut ack).map_err(|e| HilError::Process(format!("MSP ack: {e:?}")))?;
-            FcSide::Msp { fc: SimulatedFc::new(fc_cfg), ack, ack_len }
+            FcSide::Msp { fc: Box::new(SimulatedFc::new(fc_cfg)), ack, ack_len }
         }
         FcProtocol::Mavlink => FcSide::Mavlink {
             fc: Box::new(SimulatedMavFc::new(default_mav_fc(model))),
             endpoint: MavEndpoint::new(1, 1, 1, 191),
-            frame: [0; MAX_FRAME_LEN],
+            frame: Box::new([0; MAX_FRAME_LEN]),
             next_heartbeat_ms: 0,
         },
     };
@@ -443,7 +452,7 @@ pub fn fly_process(
             let a = applied_action(&scaling, &out)?;
             let before = *env.quad();
             substeps.clear();
-            let step = env.step_recording(a, &mut substeps)?;
+            let step = fly_period(&mut env, model, a, fc.inner_loop(), Some(&mut substeps))?;
             samples.push(Sample::of(env.time_s(), env.quad(), a, step.reward));
             if step.done.is_some() {
                 break;

@@ -1,9 +1,8 @@
 //! Our simulated flight controller behind Betaflight SITL's UDP protocol ([`crate::sitl`]), so the
 //! bridge of [`crate::sitl_bridge`] is tested (and CI runs) without Betaflight: state packets in, RC
 //! packets in, motor packets out, one motor packet per state packet (as the SITL answers each state
-//! packet with a PID loop). Inside, [`SimulatedFc`]'s receiver, failsafe and rates, then the
-//! simulator's own rate controller and mixer, whose rotor setpoints leave as Betaflight-ordered motor
-//! outputs.
+//! packet with a PID loop). Inside, [`SimulatedFc`]'s receiver, failsafe, rates, rate PID and mixer,
+//! whose rotor setpoints leave as Betaflight-ordered motor outputs.
 
 use std::io::{self, ErrorKind};
 use std::net::{SocketAddr, UdpSocket};
@@ -19,6 +18,7 @@ use evpilot_sim::EnvModel;
 use crate::HilError;
 use crate::closed_loop::default_fc;
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
+use crate::rate_pid::InnerLoop;
 use crate::sitl::{Conventions, FDM_PACKET_LEN, FdmPacket, MotorOrder, RC_PACKET_LEN, RcPacket};
 use crate::sitl_bridge::{BridgeConfig, SitlAddrs, SitlBridge};
 
@@ -122,12 +122,12 @@ impl SitlFc {
         }
     }
 
-    /// The FC's loop on one state packet: receiver and rates, then rate controller and mixer.
+    /// The FC's loop on one state packet: receiver and rates, then its rate PID and mixer.
     fn motor_outputs(&mut self, pkt: &FdmPacket, now_ms: u32) -> crate::sitl::ServoPacket {
         let (omega_body_rad_s, att_world_body) = self.conv.rates_and_attitude(pkt);
         let quad = QuadState { omega_body_rad_s, att_world_body, ..QuadState::default() };
         let cmd = self.fc.update(now_ms, &quad);
-        let omega = self.model.rotor_setpoints_rad_s(&quad, &cmd);
+        let omega = self.fc.rotors_rad_s(&self.model, &cmd, &quad);
         self.order.servo_of(omega, self.model.omega_range_rad_s())
     }
 }

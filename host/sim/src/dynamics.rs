@@ -252,9 +252,19 @@ impl QuadModel {
     /// in `state`, within the motor range, rad/s.
     #[inline(always)]
     pub fn rotor_setpoints_rad_s<T: Real>(&self, state: &QuadState<T>, cmd: &Ctbr<T>) -> [T; 4] {
+        let k = Vec3::splat(self.rate_gain_per_s);
+        let alpha = k.hadamard(cmd.rate_body_rad_s - state.omega_body_rad_s);
+        self.mix_rad_s(state, cmd.thrust_mps2, alpha)
+    }
+
+    /// The mixer and motor map: the rotor speeds, rad/s, that give the collective thrust acceleration
+    /// `thrust_mps2` and the body angular acceleration `alpha_body_rad_s2` in `state` (its gyroscopic
+    /// torque compensated), each rotor's thrust clamped to the motor range.
+    #[inline(always)]
+    pub fn mix_rad_s<T: Real>(&self, state: &QuadState<T>, thrust_mps2: T, alpha_body_rad_s2: Vec3<T>) -> [T; 4] {
         // A loop rather than `array::map`, which the compiler may leave out of line (and then without
         // the caller's AVX2).
-        let mut omega = self.rate_controller(state, cmd);
+        let mut omega = self.rotor_thrusts_n(state, thrust_mps2, alpha_body_rad_s2);
         for w in &mut omega {
             *w = self.omega_of_thrust_t(*w);
         }
@@ -278,6 +288,11 @@ impl QuadModel {
         self.integrate(state, thrust_n, self.substep_s);
     }
 
+    /// The gain of the low-level body-rate P controller per axis, 1/s.
+    pub fn rate_gain_per_s(&self) -> [f64; 3] {
+        self.rate_gain_per_s
+    }
+
     /// The rotors' speed range `(min, max)`, rad/s.
     pub fn omega_range_rad_s(&self) -> (f64, f64) {
         (self.omega_min_rad_s, self.omega_max_rad_s)
@@ -291,14 +306,14 @@ impl QuadModel {
         (xy, sign)
     }
 
-    /// Desired rotor thrusts of the body-rate P controller, clamped to the motor range, N.
+    /// Rotor thrusts for a collective thrust acceleration and a body angular acceleration, clamped to
+    /// the motor range, N.
     #[inline(always)]
-    fn rate_controller<T: Real>(&self, s: &QuadState<T>, cmd: &Ctbr<T>) -> [T; 4] {
+    fn rotor_thrusts_n<T: Real>(&self, s: &QuadState<T>, thrust_mps2: T, alpha_body_rad_s2: Vec3<T>) -> [T; 4] {
         let j = Vec3::splat(self.inertia_kg_m2);
-        let k = Vec3::splat(self.rate_gain_per_s);
         let w = s.omega_body_rad_s;
-        let torque = j.hadamard(k.hadamard(cmd.rate_body_rad_s - w)) + w.cross(j.hadamard(w));
-        let wrench = [cmd.thrust_mps2 * T::splat(self.mass_kg), torque.x, torque.y, torque.z];
+        let torque = j.hadamard(alpha_body_rad_s2) + w.cross(j.hadamard(w));
+        let wrench = [thrust_mps2 * T::splat(self.mass_kg), torque.x, torque.y, torque.z];
         let (lo, hi) = (T::splat(self.thrust_min_n), T::splat(self.thrust_max_n));
         let mut f = [T::splat(0.0); 4];
         for (i, fi) in f.iter_mut().enumerate() {
