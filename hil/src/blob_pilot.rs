@@ -69,6 +69,7 @@ impl EventPolicy for BlobPilot<'_> {
 mod tests {
     use super::*;
     use crate::closed_loop::fly_msp_events;
+    use crate::fc_config::FcSettings;
     use crate::link::LinkFaults;
     use evpilot_sim::observation::{CMD_BODY, PREV_ACTION};
     use evpilot_sim::{EnvModel, SimConfig, testset};
@@ -95,8 +96,16 @@ mod tests {
             (CMD_BODY..CMD_BODY + 3).chain(PREV_ACTION..PREV_ACTION + 4).chain(state_obs).collect();
         let mut pilot = BlobPilot::new(blob.clone(), &mut arena, model.quad.scaling, vector).unwrap();
         let t = testset::test_forests()[0];
-        let run =
-            fly_msp_events(&model, testset::scenario(&model, &t), LinkFaults::default(), 1, 2, &mut pilot).unwrap();
+        let run = fly_msp_events(
+            &model,
+            &FcSettings::default(),
+            testset::scenario(&model, &t),
+            LinkFaults::default(),
+            1,
+            2,
+            &mut pilot,
+        )
+        .unwrap();
         assert_eq!(run.policy_step_s.len(), run.samples.len(), "one policy step per control step");
         assert!(run.frames_ok as usize >= run.samples.len().saturating_sub(1));
         assert_eq!(run.frames_bad, 0);

@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use evpilot_core::mav::{MAX_FRAME_LEN, MavEndpoint, MavStats};
 use evpilot_core::msp::{self, Version};
-use evpilot_core::rc::{ActualRates, RcMapper, ThrottleMap};
+use evpilot_core::rc::RcMapper;
 use evpilot_core::{ActionScaling, CtbrCommand};
 use evpilot_sim::dynamics::{Ctbr, QuadState};
 use evpilot_sim::env::StepOutcome;
@@ -19,37 +19,11 @@ use evpilot_sim::trajectory::Sample;
 use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario, SimError};
 
 use crate::HilError;
-use crate::fc::{FcConfig, FcMode, SimulatedFc};
+use crate::fc::{FcMode, SimulatedFc};
+use crate::fc_config::FcSettings;
 use crate::link::{Link, LinkFaults};
-use crate::mav_fc::{MavFcConfig, MavFcMode, SimulatedMavFc};
-use crate::rate_pid::{InnerLoop, RatePidGains};
-
-/// Flight-controller and mapper settings matching the simulated platform: linear ACTUAL rates at
-/// 670 °/s, thrust linear in throttle up to the platform's maximum, Betaflight's 150 ms signal loss
-/// and a 1.5 s stage 1 at 90 % of hover thrust, and the rate PID of the simulator's own controller.
-pub fn default_fc(model: &EnvModel) -> (FcConfig, RcMapper) {
-    let q = &model.cfg.quad;
-    let throttle = ThrottleMap {
-        mass_kg: q.mass_kg as f32,
-        thrust_max_total_n: (4.0 * model.quad.thrust_max_n()) as f32,
-        quadratic: 0.0,
-        min_us: 1050,
-        max_us: 2000,
-    };
-    let mapper = RcMapper::aetr(ActualRates::linear([670.0; 3]), throttle);
-    let hover_fraction = model.quad.mass_kg * model.quad.gravity_mps2 / (4.0 * model.quad.thrust_max_n());
-    let cfg = FcConfig {
-        rates: mapper.rates,
-        throttle,
-        order: mapper.order,
-        rx_loss_ms: 150,
-        failsafe_delay_ms: 1500,
-        failsafe_throttle_us: (1050.0 + 950.0 * 0.9 * hover_fraction).round() as u16,
-        level_gain_per_s: 6.0,
-        pid: RatePidGains::of_simulator(&model.quad),
-    };
-    (cfg, mapper)
-}
+use crate::mav_fc::{MavFcMode, SimulatedMavFc};
+use crate::rate_pid::InnerLoop;
 
 /// Result of a closed-loop episode.
 #[derive(Clone, Debug)]
@@ -117,8 +91,8 @@ struct MspChain {
 }
 
 impl MspChain {
-    fn new(model: &EnvModel, faults: LinkFaults, seed: u64) -> Self {
-        let (fc_cfg, mapper) = default_fc(model);
+    fn new(model: &EnvModel, fc: &FcSettings, faults: LinkFaults, seed: u64) -> Self {
+        let (fc_cfg, mapper) = fc.msp(model);
         Self {
             fc: SimulatedFc::new(fc_cfg),
             link: Link::new(faults, seed),
@@ -206,32 +180,18 @@ fn fly_chain(
     Ok((samples, env.state().stats))
 }
 
-/// Flies `scenario` with `policy` through MSP, the link and the simulated FC.
+/// Flies `scenario` with `policy` through MSP, the link and the simulated FC set by `fc`.
 pub fn fly_msp(
     model: &EnvModel,
+    fc: &FcSettings,
     scenario: Scenario,
     faults: LinkFaults,
     seed: u64,
     policy: &mut dyn Policy,
 ) -> Result<ClosedLoopRun, SimError> {
-    let mut chain = MspChain::new(model, faults, seed);
+    let mut chain = MspChain::new(model, fc, faults, seed);
     let (samples, stats) = fly_chain(&mut chain, model, scenario, policy)?;
     Ok(chain.finish(samples, stats, Vec::new()))
-}
-
-/// Settings of the simulated MAVLink FC matching the platform: thrust normalised by the maximum
-/// collective thrust (as `evpilot_core::mav` sends it), PX4's 1 s offboard loss, landing at 90 % of
-/// hover thrust.
-pub fn default_mav_fc(model: &EnvModel) -> MavFcConfig {
-    let q = &model.quad;
-    MavFcConfig {
-        companion_system: 1,
-        thrust_max_mps2: f64::from(q.scaling.thrust_mean_mps2 + q.scaling.thrust_half_range_mps2),
-        offboard_loss_ms: 1000,
-        land_thrust_mps2: 0.9 * q.gravity_mps2,
-        level_gain_per_s: 6.0,
-        pid: RatePidGains::of_simulator(q),
-    }
 }
 
 /// Result of a flight through MAVLink.
@@ -288,16 +248,17 @@ impl Chain for MavChain {
     }
 }
 
-/// Flies `scenario` with `policy` through MAVLink, the link and the simulated MAVLink FC.
+/// Flies `scenario` with `policy` through MAVLink, the link and the simulated MAVLink FC set by `fc`.
 pub fn fly_mavlink(
     model: &EnvModel,
+    fc: &FcSettings,
     scenario: Scenario,
     faults: LinkFaults,
     seed: u64,
     policy: &mut dyn Policy,
 ) -> Result<MavRun, SimError> {
     let mut chain = MavChain {
-        fc: SimulatedMavFc::new(default_mav_fc(model)),
+        fc: SimulatedMavFc::new(fc.mavlink(model)),
         link: Link::new(faults, seed),
         endpoint: MavEndpoint::new(1, 191, 1, 1),
         frame: [0u8; MAX_FRAME_LEN],
@@ -319,18 +280,19 @@ pub trait EventPolicy {
     fn act(&mut self, counts: &[u16], obs: &[f32]) -> Result<[f32; 4], HilError>;
 }
 
-/// Flies `scenario` with the event policy `policy` through MSP, the link and the simulated FC; the
-/// event camera (seeded by `camera_seed`) renders every step. Records the wall time of each policy
-/// step.
+/// Flies `scenario` with the event policy `policy` through MSP, the link and the simulated FC set by
+/// `fc`; the event camera (seeded by `camera_seed`) renders every step. Records the wall time of each
+/// policy step.
 pub fn fly_msp_events(
     model: &EnvModel,
+    fc: &FcSettings,
     scenario: Scenario,
     faults: LinkFaults,
     seed: u64,
     camera_seed: u64,
     policy: &mut dyn EventPolicy,
 ) -> Result<ClosedLoopRun, HilError> {
-    let mut chain = MspChain::new(model, faults, seed);
+    let mut chain = MspChain::new(model, fc, faults, seed);
     let mut env = Env::new(model.clone(), scenario);
     let forest = &env.state().scenario.forest;
     let mut cam = EventCamera::new(&model.cfg.camera, model.quad.control_dt_s, forest, env.quad(), camera_seed)?;
@@ -371,7 +333,9 @@ mod tests {
         let mut direct = Env::new(m.clone(), testset::scenario(&m, &t));
         let ctl = HoverAndGo::default();
         direct.fly(&mut ctl.clone()).unwrap();
-        let run = fly_msp(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, &mut ctl.clone()).unwrap();
+        let run =
+            fly_msp(&m, &FcSettings::default(), testset::scenario(&m, &t), LinkFaults::default(), 1, &mut ctl.clone())
+                .unwrap();
         assert_eq!(direct.state().stats.done, Some(DoneReason::Success));
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
         // Microsecond quantisation of the sticks changes the flight only slightly.
@@ -386,17 +350,22 @@ mod tests {
         let m = model();
         let t = testset::test_forests()[0];
         let cut_ms = 3000;
-        let run = fly_msp(
-            &m,
-            testset::scenario(&m, &t),
-            LinkFaults { cut_at_ms: Some(cut_ms), ..LinkFaults::default() },
-            2,
-            &mut HoverAndGo::default(),
-        )
-        .unwrap();
+        let fly = |fc: &FcSettings| {
+            let faults = LinkFaults { cut_at_ms: Some(cut_ms), ..LinkFaults::default() };
+            fly_msp(&m, fc, testset::scenario(&m, &t), faults, 2, &mut HoverAndGo::default()).unwrap()
+        };
         let dt = 20;
-        let stage1 = run.fc_modes.iter().position(|&m| m == FcMode::FailsafeStage1).unwrap() as u32 * dt;
-        let stage2 = run.fc_modes.iter().position(|&m| m == FcMode::FailsafeStage2).unwrap() as u32 * dt;
+        let stages = |run: &ClosedLoopRun| {
+            let at = |mode| run.fc_modes.iter().position(|&m| m == mode).unwrap() as u32 * dt;
+            (at(FcMode::FailsafeStage1), at(FcMode::FailsafeStage2))
+        };
+        // The `[fc]` settings set the timing: signal loss after 300 ms, stage 1 for 1 s.
+        let slow = FcSettings { rx_loss_ms: 300, failsafe_delay_ms: 1000, ..FcSettings::default() };
+        let (stage1, stage2) = stages(&fly(&slow));
+        assert!(stage1 > cut_ms + 300 - dt && stage1 <= cut_ms + 300 + dt, "stage 1 at {stage1} ms");
+        assert!(stage2 >= stage1 + 1000 && stage2 <= stage1 + 1000 + dt, "stage 2 at {stage2} ms");
+        let run = fly(&FcSettings::default());
+        let (stage1, stage2) = stages(&run);
         // The last frame arrived just before the cut; signal loss is declared 150 ms later, within one
         // control period.
         assert!(stage1 > cut_ms + 150 - dt && stage1 <= cut_ms + 150 + dt, "stage 1 at {stage1} ms");
@@ -411,13 +380,49 @@ mod tests {
     }
 
     #[test]
+    fn the_fcs_rate_pid_flies_the_vehicle() {
+        let m = model();
+        let t = testset::test_forests()[0];
+        let fly = |fc: &FcSettings| {
+            fly_msp(&m, fc, testset::scenario(&m, &t), LinkFaults::default(), 1, &mut HoverAndGo::default()).unwrap()
+        };
+        let p = fly(&FcSettings::default());
+        // A PID with integral and derivative terms flies the same course, not the same bits.
+        let pid = FcSettings { pid_i_per_s2: [20.0; 3], pid_d: [0.02; 3], ..FcSettings::default() };
+        let pid = fly(&pid);
+        assert_eq!(pid.stats.done, p.stats.done);
+        assert!(pid.samples != p.samples, "the gains reach the rate loop");
+        let apart = pid
+            .samples
+            .iter()
+            .zip(&p.samples)
+            .map(|(a, b)| (0..3).map(|k| (a.pos_world_m[k] - b.pos_world_m[k]).abs()).fold(0.0, f64::max))
+            .fold(0.0, f64::max);
+        assert!(apart < 0.5, "{apart} m apart");
+        // Without any gain the rate loop commands no torque: the vehicle never turns, whatever the
+        // controller asks.
+        let spin =
+            |run: &ClosedLoopRun| run.samples.iter().flat_map(|s| s.omega_body_rad_s).map(f64::abs).fold(0.0, f64::max);
+        let none = fly(&FcSettings { pid_p_per_s: Some([0.0; 3]), ..FcSettings::default() });
+        assert!(spin(&p) > 0.1 && spin(&none) == 0.0, "body rates up to {} and {} rad/s", spin(&p), spin(&none));
+    }
+
+    #[test]
     fn mavlink_in_the_loop_flies_like_the_direct_controller() {
         let m = model();
         let t = testset::test_forests()[0];
         let mut direct = Env::new(m.clone(), testset::scenario(&m, &t));
         let ctl = HoverAndGo::default();
         direct.fly(&mut ctl.clone()).unwrap();
-        let run = fly_mavlink(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, &mut ctl.clone()).unwrap();
+        let run = fly_mavlink(
+            &m,
+            &FcSettings::default(),
+            testset::scenario(&m, &t),
+            LinkFaults::default(),
+            1,
+            &mut ctl.clone(),
+        )
+        .unwrap();
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
         // f32 rates and thrust on the wire: the flight is the direct one, step for step.
         assert_eq!(run.stats.steps, direct.state().stats.steps);
@@ -430,7 +435,9 @@ mod tests {
         let m = model();
         let t = testset::test_forests()[0];
         let faults = LinkFaults { cut_at_ms: Some(2000), ..LinkFaults::default() };
-        let run = fly_mavlink(&m, testset::scenario(&m, &t), faults, 2, &mut HoverAndGo::default()).unwrap();
+        let run =
+            fly_mavlink(&m, &FcSettings::default(), testset::scenario(&m, &t), faults, 2, &mut HoverAndGo::default())
+                .unwrap();
         let land = run.modes.iter().position(|&m| m == MavFcMode::Land).unwrap() as u32 * 20;
         // The last setpoint arrived just before the cut; PX4's 1 s offboard loss, within a period.
         assert!((2000 + 1000 - 20..=2000 + 1000 + 20).contains(&land), "land at {land} ms");
@@ -445,7 +452,7 @@ mod tests {
         use evpilot_core::failsafe::Setpoint;
         use evpilot_sim::math::Quat;
         let m = model();
-        let mut fc = SimulatedMavFc::new(default_mav_fc(&m));
+        let mut fc = SimulatedMavFc::new(FcSettings::default().mavlink(&m));
         let mut ep = MavEndpoint::new(1, 191, 1, 1);
         let mut frame = [0u8; MAX_FRAME_LEN];
         let mut quad = m.quad.hover_state([50.0, 50.0, 3.0], 0.0);
@@ -469,7 +476,8 @@ mod tests {
         let t = testset::test_forests()[2];
         // 0.2 % of bytes lost and 0.2 % corrupted: about 9 % of frames lost, never 8 in a row.
         let faults = LinkFaults { drop_prob: 0.002, corrupt_prob: 0.002, cut_at_ms: None };
-        let run = fly_msp(&m, testset::scenario(&m, &t), faults, 3, &mut HoverAndGo::default()).unwrap();
+        let run = fly_msp(&m, &FcSettings::default(), testset::scenario(&m, &t), faults, 3, &mut HoverAndGo::default())
+            .unwrap();
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
         assert!(run.frames_bad > 0, "the decoder saw corrupted frames");
         assert!(run.frames_ok < run.stats.steps, "some frames were lost");

@@ -7,6 +7,7 @@
 pub mod blob_pilot;
 pub mod closed_loop;
 pub mod fc;
+pub mod fc_config;
 pub mod link;
 pub mod mav_fc;
 pub mod process;
@@ -32,4 +33,7 @@ pub enum HilError {
     /// The companion process or its links failed (process-level loop).
     #[error("process-level loop: {0}")]
     Process(String),
+    /// A flight-controller setting out of range (`[fc]` of the run config).
+    #[error("config: {0}")]
+    Config(String),
 }

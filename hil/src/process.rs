@@ -34,8 +34,9 @@ use rand_chacha::ChaCha8Rng;
 use serialport::{SerialPort, TTYPort};
 
 use crate::HilError;
-use crate::closed_loop::{ClosedLoopRun, applied_action, default_fc, default_mav_fc, fly_period};
+use crate::closed_loop::{ClosedLoopRun, applied_action, fly_period};
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
+use crate::fc_config::FcSettings;
 use crate::mav_fc::{MavFcMode, SimulatedMavFc};
 use crate::rate_pid::InnerLoop;
 use mavlink::dialects::common::{
@@ -71,6 +72,8 @@ pub struct ProcessSetup {
     pub faults: ProcessFaults,
     /// The protocol to the flight controller (MAVLink: the FC also streams the state).
     pub protocol: FcProtocol,
+    /// The flight controller's settings.
+    pub fc: FcSettings,
 }
 
 /// The flight controller the companion talks to.
@@ -135,9 +138,9 @@ fn io(what: &str) -> impl FnOnce(std::io::Error) -> HilError + '_ {
     move |e| HilError::Process(format!("{what}: {e}"))
 }
 
-/// The `companion.toml` the harness runs the companion with: the platform and FC settings of
-/// `model` and [`default_fc`], lockstep UDP events, and MSP (state over UDP) or MAVLink (state from
-/// the FC) on `pty`.
+/// The `companion.toml` the harness runs the companion with: the platform of `model`, the rates and
+/// throttle map of the MSP FC `fc`, lockstep UDP events, and MSP (state over UDP) or MAVLink (state
+/// from the FC) on `pty`.
 pub fn companion_config(
     model: &EnvModel,
     fc: &FcConfig,
@@ -374,7 +377,7 @@ pub fn fly_process(
     setup: &ProcessSetup,
 ) -> Result<ProcessRun, HilError> {
     std::fs::create_dir_all(&setup.work_dir).map_err(io("creating the work directory"))?;
-    let (fc_cfg, _) = default_fc(model);
+    let (fc_cfg, _) = setup.fc.msp(model);
     let (master, slave) = TTYPort::pair().map_err(|e| HilError::Process(format!("opening a PTY pair: {e}")))?;
     let pty = slave.name().ok_or_else(|| HilError::Process("the PTY has no name".into()))?;
     drop(slave);
@@ -414,7 +417,7 @@ pub fn fly_process(
             FcSide::Msp { fc: Box::new(SimulatedFc::new(fc_cfg)), ack, ack_len }
         }
         FcProtocol::Mavlink => FcSide::Mavlink {
-            fc: Box::new(SimulatedMavFc::new(default_mav_fc(model))),
+            fc: Box::new(SimulatedMavFc::new(setup.fc.mavlink(model))),
             endpoint: MavEndpoint::new(1, 1, 1, 191),
             frame: Box::new([0; MAX_FRAME_LEN]),
             next_heartbeat_ms: 0,

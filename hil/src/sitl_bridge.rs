@@ -17,7 +17,8 @@ use evpilot_sim::trajectory::Sample;
 use evpilot_sim::{Env, EnvModel, EpisodeStats, Policy, Scenario};
 
 use crate::HilError;
-use crate::closed_loop::{EventPolicy, default_fc};
+use crate::closed_loop::EventPolicy;
+use crate::fc_config::FcSettings;
 use crate::sitl::{Conventions, MotorOrder, RcPacket, SERVO_PACKET_LEN, ServoPacket};
 
 /// Where the SITL listens and we listen.
@@ -52,11 +53,19 @@ pub struct BridgeConfig {
     pub reply_timeout: Duration,
     /// Time the vehicle is held at its start while the FC arms, s (half disarmed, half armed).
     pub hold_s: f64,
+    /// The FC's rates and throttle map, which the RC the bridge sends is mapped with (and, for
+    /// [`crate::sitl_fc`], the simulated FC's settings).
+    pub fc: FcSettings,
 }
 
 impl Default for BridgeConfig {
     fn default() -> Self {
-        Self { conventions: Conventions::default(), reply_timeout: Duration::from_secs(1), hold_s: 1.0 }
+        Self {
+            conventions: Conventions::default(),
+            reply_timeout: Duration::from_secs(1),
+            hold_s: 1.0,
+            fc: FcSettings::default(),
+        }
     }
 }
 
@@ -214,7 +223,7 @@ impl SitlBridge {
         flown: &mut StepFlown<'_>,
     ) -> Result<SitlRun, HilError> {
         let model = env.model().clone();
-        let (_, mapper) = default_fc(&model);
+        let (_, mapper) = self.cfg.fc.msp(&model);
         let origin = env.quad().pos_world_m;
         let h_s = model.quad.substep_s;
         let mut run =
@@ -288,7 +297,15 @@ mod tests {
         let t = testset::test_forests()[0];
         let run = sitl.bridge().fly(&m, testset::scenario(&m, &t), &mut HoverAndGo::default()).unwrap();
         let fc_stats = sitl.finish().unwrap();
-        let msp = fly_msp(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, &mut HoverAndGo::default()).unwrap();
+        let msp = fly_msp(
+            &m,
+            &FcSettings::default(),
+            testset::scenario(&m, &t),
+            LinkFaults::default(),
+            1,
+            &mut HoverAndGo::default(),
+        )
+        .unwrap();
         assert_eq!(run.stats.done, Some(DoneReason::Success), "{:?}", run.stats);
         assert_eq!(fc_stats.state_packets, run.state_packets);
         assert_eq!(fc_stats.malformed, 0);
@@ -333,9 +350,16 @@ mod tests {
         let (run, steps_s) = sitl.bridge().fly_events(&m, testset::scenario(&m, &t), 7, &mut pilot).unwrap();
         sitl.finish().unwrap();
         let sitl_events = pilot.events;
-        let msp =
-            crate::closed_loop::fly_msp_events(&m, testset::scenario(&m, &t), LinkFaults::default(), 1, 7, &mut pilot)
-                .unwrap();
+        let msp = crate::closed_loop::fly_msp_events(
+            &m,
+            &FcSettings::default(),
+            testset::scenario(&m, &t),
+            LinkFaults::default(),
+            1,
+            7,
+            &mut pilot,
+        )
+        .unwrap();
         assert_eq!((run.samples.len(), steps_s.len()), (40, 40));
         assert!(sitl_events > 0, "the camera rendered the flown steps");
         // Hovering in place on both paths: the same camera sees nearly the same scene.

@@ -16,7 +16,6 @@ use evpilot_sim::dynamics::{QuadModel, QuadState};
 use evpilot_sim::EnvModel;
 
 use crate::HilError;
-use crate::closed_loop::default_fc;
 use crate::fc::{FcConfig, FcMode, SimulatedFc};
 use crate::rate_pid::InnerLoop;
 use crate::sitl::{Conventions, FDM_PACKET_LEN, FdmPacket, MotorOrder, RC_PACKET_LEN, RcPacket};
@@ -141,12 +140,12 @@ pub struct LoopbackSitl {
 }
 
 impl LoopbackSitl {
-    /// Starts the FC with `model`'s default settings ([`default_fc`]).
+    /// Starts the FC with the settings of `cfg.fc` on `model`'s platform.
     pub fn start(model: &EnvModel, cfg: BridgeConfig) -> Result<Self, HilError> {
         let any = SocketAddr::from(([127, 0, 0, 1], 0));
         let io = |e: io::Error| HilError::Process(format!("simulated SITL FC: {e}"));
         let unbound = SitlBridge::bind(model, SitlAddrs { fc_state: any, fc_rc: any, motors: any }, cfg)?;
-        let (fc_cfg, _) = default_fc(model);
+        let (fc_cfg, _) = cfg.fc.msp(model);
         let mut fc =
             SitlFc::bind(fc_cfg, &model.quad, cfg.conventions, (any, any), unbound.addrs().motors).map_err(io)?;
         let (fc_state, fc_rc) = fc.addrs().map_err(io)?;

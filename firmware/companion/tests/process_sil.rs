@@ -14,8 +14,9 @@ use evpilot_core::failsafe::Fault;
 use evpilot_core::flight_log::{self, FLAG_STATE_VALID, LogRecord, SetpointKind};
 use evpilot_core::wire::{EventRecord, StateDatagram, encode_event_record};
 use evpilot_hil::blob_pilot::BlobPilot;
-use evpilot_hil::closed_loop::{default_fc, fly_msp_events};
+use evpilot_hil::closed_loop::fly_msp_events;
 use evpilot_hil::fc::FcMode;
+use evpilot_hil::fc_config::FcSettings;
 use evpilot_hil::link::LinkFaults;
 use evpilot_hil::mav_fc::MavFcMode;
 use evpilot_hil::process::{
@@ -47,6 +48,7 @@ fn setup(name: &str, faults: ProcessFaults, protocol: FcProtocol) -> ProcessSetu
         real_time: false,
         faults,
         protocol,
+        fc: FcSettings::default(),
     }
 }
 
@@ -206,9 +208,16 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
     // Command, previous action, then the full state (height, rotation, velocity, body rates).
     let vector = (CMD_BODY..CMD_BODY + 3).chain(PREV_ACTION..PREV_ACTION + 4).chain(HEIGHT..OMEGA_BODY + 3).collect();
     let mut pilot = BlobPilot::new(blob, &mut arena, model.quad.scaling, vector).unwrap();
-    let reference =
-        fly_msp_events(&model, testset::scenario(&model, &t), LinkFaults::default(), 1, camera_seed, &mut pilot)
-            .unwrap();
+    let reference = fly_msp_events(
+        &model,
+        &FcSettings::default(),
+        testset::scenario(&model, &t),
+        LinkFaults::default(),
+        1,
+        camera_seed,
+        &mut pilot,
+    )
+    .unwrap();
 
     let setup = setup("equal", ProcessFaults::default(), FcProtocol::Msp);
     let p = fly_process(&model, testset::scenario(&model, &t), camera_seed, &setup).unwrap();
@@ -257,7 +266,7 @@ fn a_first_tick_without_a_state_waits_for_its_repeat() {
     std::fs::create_dir_all(&dir).unwrap();
     let free_port = || UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let ports = (free_port(), free_port());
-    let (fc, _) = default_fc(&model);
+    let (fc, _) = FcSettings::default().msp(&model);
     let cfg = companion_config(&model, &fc, FcProtocol::Msp, "full", ports, "/nonexistent/fc");
     std::fs::write(dir.join("companion.toml"), cfg).unwrap();
     let log = dir.join("flight.evlog");

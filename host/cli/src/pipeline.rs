@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use evpilot_hil::fc_config::FcSettings;
 use evpilot_learn::dagger::DaggerConfig;
 use evpilot_learn::dataset::DatasetConfig;
 use evpilot_learn::offline::OfflineConfig;
@@ -47,6 +48,9 @@ pub struct PipelineConfig {
     /// How the DAgger baselines train their event student.
     #[serde(default)]
     pub dagger: DaggerConfig,
+    /// The simulated flight controllers of the SIL loops.
+    #[serde(default)]
+    pub fc: FcSettings,
 }
 
 impl PipelineConfig {
@@ -65,6 +69,7 @@ impl PipelineConfig {
         cfg.offline.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.online.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.dagger.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.fc.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -128,6 +133,10 @@ impl StageDeps {
     pub const DAGGER: Self = Self { inherits: Some(&Self::ONLINE), sections: &["dagger"] };
     /// The fixed-point export of the approximate-IL student: the online stage's inputs.
     pub const EXPORT: Self = Self { inherits: Some(&Self::ONLINE), sections: &[] };
+    /// The scripted controller through MSP and the simulated flight controller.
+    pub const REFERENCE_MSP: Self = Self { inherits: Some(&Self::REFERENCE), sections: &["fc"] };
+    /// The exported blob and its float student in the SIL loop.
+    pub const SIL: Self = Self { inherits: Some(&Self::EXPORT), sections: &["fc"] };
 
     /// Every dotted section path, own and inherited.
     pub fn paths(&self) -> Vec<&'static str> {

@@ -141,7 +141,11 @@ impl Reference {
 /// Runs (or reuses, for the same config hash) the evaluation stage of the reference controller.
 fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Reference) -> Result<Method> {
     let name = r.stage();
-    let hash = &cfg.stage_hash(StageDeps::REFERENCE)?;
+    let deps = match r {
+        Reference::Direct => StageDeps::REFERENCE,
+        Reference::MspLoop => StageDeps::REFERENCE_MSP,
+    };
+    let hash = &cfg.stage_hash(deps)?;
     let stage = Stage::new(run_dir, name, hash);
     let json = stage.dir.join("eval.json");
     if stage.is_done() && !force {
@@ -160,7 +164,8 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
         }
         Reference::MspLoop => {
             let fly = |case: &EvalCase, scenario: Scenario| {
-                let run = fly_msp(&model, scenario, LinkFaults::default(), case.seed, &mut HoverAndGo::default())?;
+                let run =
+                    fly_msp(&model, &cfg.fc, scenario, LinkFaults::default(), case.seed, &mut HoverAndGo::default())?;
                 Ok::<_, LearnError>((run.samples, run.stats))
             };
             eval::evaluate_with(&model, r.label(), &cases, &fly, Some(&stage.dir), &|| bar.inc(1))?

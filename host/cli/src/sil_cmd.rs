@@ -156,6 +156,7 @@ fn learn_error(e: HilError) -> LearnError {
         HilError::Events(e) => LearnError::Events(e),
         HilError::Policy(why) => LearnError::Data { path: "<policy>".into(), why },
         HilError::Process(why) => LearnError::Data { path: "<companion>".into(), why },
+        HilError::Config(why) => LearnError::Data { path: "<[fc] config>".into(), why },
     }
 }
 
@@ -189,7 +190,7 @@ pub fn sil(
         let mut arena = vec![0i8; blob.arena_len];
         let mut pilot =
             BlobPilot::new(blob.clone(), &mut arena, model.quad.scaling, vector_obs.clone()).map_err(learn_error)?;
-        let run = fly_msp_events(&model, scenario, LinkFaults::default(), case.seed, case.seed, &mut pilot)
+        let run = fly_msp_events(&model, &cfg.fc, scenario, LinkFaults::default(), case.seed, case.seed, &mut pilot)
             .map_err(learn_error)?;
         latencies
             .lock()
@@ -207,7 +208,7 @@ pub fn sil(
     let t0 = std::time::Instant::now();
     let fly_float = |case: &eval::EvalCase, scenario| {
         let mut pilot = FloatPilot { pilot: EventPilot::load(checkpoint)?, prev_action: None, obs: Vec::new() };
-        let run = fly_msp_events(&model, scenario, LinkFaults::default(), case.seed, case.seed, &mut pilot)
+        let run = fly_msp_events(&model, &cfg.fc, scenario, LinkFaults::default(), case.seed, case.seed, &mut pilot)
             .map_err(learn_error)?;
         Ok((run.samples, run.stats))
     };
@@ -231,13 +232,14 @@ pub fn sil(
 /// The main job's SIL stage: the `export` stage's blob and the checkpoint it came from, into
 /// `runs/<name>/sil/`; skipped when done for the same config.
 pub fn sil_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool) -> Result<SilSummary> {
-    let hash = cfg.stage_hash(StageDeps::EXPORT)?;
+    let hash = cfg.stage_hash(StageDeps::SIL)?;
     let stage = Stage::new(run_dir, "sil", &hash);
     if !force && let Some(summary) = stage.finished_summary()? {
         tracing::info!("stage sil: output exists for config {hash}, skipped");
         return Ok(summary);
     }
-    let export: crate::export_cmd::ExportReport = Stage::new(run_dir, "export", &hash)
+    let export_hash = cfg.stage_hash(StageDeps::EXPORT)?;
+    let export: crate::export_cmd::ExportReport = Stage::new(run_dir, "export", &export_hash)
         .finished_summary()?
         .context("the export stage has not run (evpilot run runs it before sil)")?;
     let blob = run_dir.join("export").join("model.evb");
@@ -304,6 +306,7 @@ pub fn sil_process(
             real_time,
             faults: ProcessFaults::default(),
             protocol,
+            fc: cfg.fc,
         };
         let p = fly_process(&model, scenario, case.seed, &setup).map_err(learn_error)?;
         let (samples, stats) = (p.run.samples.clone(), p.run.stats);
@@ -475,7 +478,7 @@ pub fn run(args: &SilArgs) -> Result<()> {
                 Conventions::default().position
             },
         };
-        let bridge_cfg = BridgeConfig { conventions, ..BridgeConfig::default() };
+        let bridge_cfg = BridgeConfig { conventions, fc: cfg.fc, ..BridgeConfig::default() };
         let source = if args.fc == "sitl-sim" {
             SitlFcSource::Simulated
         } else {
