@@ -366,6 +366,9 @@ mod tests {
         assert!(stage2 >= stage1 + 1000 && stage2 <= stage1 + 1000 + dt, "stage 2 at {stage2} ms");
         let run = fly(&FcSettings::default());
         let (stage1, stage2) = stages(&run);
+        let cut = LinkFaults { cut_at_ms: Some(cut_ms), ..LinkFaults::default() };
+        let verdict = crate::fault_check::Expected::of_link(&cut, &FcSettings::default(), dt).judge(&run, &[], &[], dt);
+        assert!(verdict.passed, "{verdict:?}");
         // The last frame arrived just before the cut; signal loss is declared 150 ms later, within one
         // control period.
         assert!(stage1 > cut_ms + 150 - dt && stage1 <= cut_ms + 150 + dt, "stage 1 at {stage1} ms");
@@ -482,5 +485,8 @@ mod tests {
         assert!(run.frames_bad > 0, "the decoder saw corrupted frames");
         assert!(run.frames_ok < run.stats.steps, "some frames were lost");
         assert!(run.fc_modes.iter().all(|&m| m == FcMode::Rc), "isolated lost frames never trip the 150 ms failsafe");
+        let verdict =
+            crate::fault_check::Expected::of_link(&faults, &FcSettings::default(), 20).judge(&run, &[], &[], 20);
+        assert!(verdict.passed && verdict.engaged_after_ms.is_none(), "{verdict:?}");
     }
 }

@@ -6,6 +6,7 @@
 
 pub mod blob_pilot;
 pub mod closed_loop;
+pub mod fault_check;
 pub mod fc;
 pub mod fc_config;
 pub mod link;

@@ -15,6 +15,7 @@ use evpilot_core::flight_log::{self, FLAG_STATE_VALID, LogRecord, SetpointKind};
 use evpilot_core::wire::{EventRecord, StateDatagram, encode_event_record};
 use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::fly_msp_events;
+use evpilot_hil::fault_check::{Expected, Verdict};
 use evpilot_hil::fc::FcMode;
 use evpilot_hil::fc_config::FcSettings;
 use evpilot_hil::link::LinkFaults;
@@ -103,7 +104,15 @@ fn a_frozen_camera_or_stale_state_engages_the_companions_failsafe_in_time() {
         let done = p.run.stats.done;
         assert!(matches!(done, Some(DoneReason::Ground | DoneReason::TimeLimit)), "{name}: {done:?}");
         assert!(p.run.fc_modes.iter().all(|&m| m == FcMode::Rc), "{name}: the FC link stays up");
+        // The CLI's pass criterion agrees (`evpilot sil --process --freeze-camera-at-ms …`).
+        let verdict = judge(&faults, FcProtocol::Msp, &p, &records);
+        assert!(verdict.passed, "{name}: {verdict:?}");
     }
+}
+
+/// The verdict of `evpilot_hil::fault_check` on a process-level flight with `faults`.
+fn judge(faults: &ProcessFaults, protocol: FcProtocol, p: &ProcessRun, records: &[LogRecord]) -> Verdict {
+    Expected::of_process(faults, protocol, &FcSettings::default(), 20).judge(&p.run, records, &p.mav_modes, 20)
 }
 
 /// A cut serial link: the flight controller's own signal-loss failsafe levels within a period of its
@@ -111,12 +120,10 @@ fn a_frozen_camera_or_stale_state_engages_the_companions_failsafe_in_time() {
 #[test]
 fn a_cut_link_engages_the_flight_controllers_failsafe_in_time() {
     let model = golden_model();
-    let (p, _) = fly_with(
-        &model,
-        "cut",
-        ProcessFaults { cut_link_at_ms: Some(100), ..ProcessFaults::default() },
-        FcProtocol::Msp,
-    );
+    let faults = ProcessFaults { cut_link_at_ms: Some(100), ..ProcessFaults::default() };
+    let (p, records) = fly_with(&model, "cut", faults, FcProtocol::Msp);
+    let verdict = judge(&faults, FcProtocol::Msp, &p, &records);
+    assert!(verdict.passed && verdict.engaged_after_ms.is_some_and(|d| d <= 190), "{verdict:?}");
     let modes = &p.run.fc_modes;
     let stage1 = modes.iter().position(|&m| m == FcMode::FailsafeStage1).expect("stage 1") as u32 * 20;
     assert!((100 + 150 - 20..=100 + 150 + 20).contains(&stage1), "stage 1 at {stage1} ms");
@@ -151,6 +158,11 @@ fn dropped_event_datagrams_are_harmless() {
     );
     assert!(records.iter().any(|r| r.events == 0 && r.step > 1), "some windows lost their events");
     assert_no_failsafe(&p, &records);
+    let faults = ProcessFaults { drop_events_prob: 0.1, seed: 3, ..ProcessFaults::default() };
+    assert!(judge(&faults, FcProtocol::Msp, &p, &records).passed);
+    // Judged as a frozen camera, the same flight fails: no failsafe engaged.
+    let frozen = ProcessFaults { freeze_camera_at_ms: Some(100), ..ProcessFaults::default() };
+    assert!(!judge(&frozen, FcProtocol::Msp, &p, &records).passed);
 }
 
 /// Latency jitter: one period in ten has its datagrams arrive a period late. The late events are

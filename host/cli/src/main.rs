@@ -20,6 +20,7 @@ mod pipeline;
 mod render_cmd;
 mod run;
 mod sil_cmd;
+mod sil_faults;
 mod sim;
 mod teacher_cmd;
 

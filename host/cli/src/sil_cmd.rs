@@ -10,12 +10,13 @@ use std::sync::Mutex;
 
 use anyhow::{Context, Result, bail};
 use evpilot_core::blob::Blob;
+use evpilot_core::flight_log;
 use evpilot_export::student::fnv1a64;
 use evpilot_hil::HilError;
 use evpilot_hil::blob_pilot::BlobPilot;
 use evpilot_hil::closed_loop::{EventPolicy, fly_msp_events};
-use evpilot_hil::link::LinkFaults;
-use evpilot_hil::process::{FcProtocol, ProcessFaults, ProcessSetup, fly_process};
+use evpilot_hil::fault_check::Expected;
+use evpilot_hil::process::{FcProtocol, ProcessSetup, fly_process};
 use evpilot_hil::sitl::{Conventions, GyroYaw, PositionField};
 use evpilot_hil::sitl_bridge::{BridgeConfig, SitlAddrs, SitlBridge};
 use evpilot_hil::sitl_fc::LoopbackSitl;
@@ -26,6 +27,7 @@ use evpilot_sim::EnvModel;
 use serde::{Deserialize, Serialize};
 
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, progress_bar, write_atomic};
+use crate::sil_faults::{FaultArgs, FaultReport};
 
 /// Arguments of `evpilot sil`.
 #[derive(Debug, clap::Args)]
@@ -83,6 +85,9 @@ pub struct SilArgs {
     /// Tree densities for `--seeds`, trees/m² (comma-separated; default 0.04,0.05).
     #[arg(long, value_delimiter = ',')]
     pub density: Vec<f64>,
+    /// Faults to inject, and the pass criteria they are judged by.
+    #[command(flatten)]
+    pub faults: FaultArgs,
 }
 
 /// Per-step latency of the blob's policy step in the loop, ms.
@@ -121,6 +126,9 @@ pub struct SilSummary {
     pub fixed_wall_s: f64,
     /// Wall time of the float student's flights, s.
     pub float_wall_s: f64,
+    /// With faults injected: the blob's flights judged by their pass criteria.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub faults: Option<FaultReport>,
 }
 
 /// The float student as an event policy; like the blob (`BlobPilot`), it reads its own last action as
@@ -166,8 +174,11 @@ pub fn sil(
     cfg: &PipelineConfig,
     (blob_path, checkpoint): (&Path, &Path),
     cases: &[eval::EvalCase],
+    faults: &FaultArgs,
     out: &Path,
 ) -> Result<SilSummary> {
+    let link = faults.in_process()?;
+    let verdicts = Mutex::new(Vec::new());
     let bytes = std::fs::read(blob_path).with_context(|| format!("reading {}", blob_path.display()))?;
     let blob = Blob::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: not a valid blob ({e:?})", blob_path.display()))?;
     let ckpt = std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
@@ -181,6 +192,7 @@ pub fn sil(
         );
     }
     let model = EnvModel::new(cfg.sim.clone())?;
+    let period_ms = (model.quad.control_dt_s * 1000.0).round() as u32;
     let vector_obs = EventPilot::load(checkpoint)?.student().vector_obs_indices();
     let latencies = Mutex::new(Vec::new());
 
@@ -190,12 +202,13 @@ pub fn sil(
         let mut arena = vec![0i8; blob.arena_len];
         let mut pilot =
             BlobPilot::new(blob.clone(), &mut arena, model.quad.scaling, vector_obs.clone()).map_err(learn_error)?;
-        let run = fly_msp_events(&model, &cfg.fc, scenario, LinkFaults::default(), case.seed, case.seed, &mut pilot)
+        let run = fly_msp_events(&model, &cfg.fc, scenario, link, case.seed ^ faults.fault_seed, case.seed, &mut pilot)
             .map_err(learn_error)?;
-        latencies
-            .lock()
-            .map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?
-            .extend(&run.policy_step_s);
+        latencies.lock().map_err(|_| poisoned(out))?.extend(&run.policy_step_s);
+        if faults.any() {
+            let verdict = Expected::of_link(&link, &cfg.fc, period_ms).judge(&run, &[], &[], period_ms);
+            verdicts.lock().map_err(|_| poisoned(out))?.push((case.index, verdict));
+        }
         Ok((run.samples, run.stats))
     };
     let label = "Approx IL student, int8 blob via MSP + simulated FC";
@@ -208,7 +221,7 @@ pub fn sil(
     let t0 = std::time::Instant::now();
     let fly_float = |case: &eval::EvalCase, scenario| {
         let mut pilot = FloatPilot { pilot: EventPilot::load(checkpoint)?, prev_action: None, obs: Vec::new() };
-        let run = fly_msp_events(&model, &cfg.fc, scenario, LinkFaults::default(), case.seed, case.seed, &mut pilot)
+        let run = fly_msp_events(&model, &cfg.fc, scenario, link, case.seed ^ faults.fault_seed, case.seed, &mut pilot)
             .map_err(learn_error)?;
         Ok((run.samples, run.stats))
     };
@@ -226,7 +239,12 @@ pub fn sil(
         latency,
         fixed_wall_s,
         float_wall_s,
+        faults: faults.any().then(|| FaultReport::of(faults, verdicts)),
     })
+}
+
+fn poisoned(out: &Path) -> LearnError {
+    LearnError::Data { path: out.into(), why: "poisoned".into() }
 }
 
 /// The main job's SIL stage: the `export` stage's blob and the checkpoint it came from, into
@@ -243,7 +261,8 @@ pub fn sil_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool) -> Result<Si
         .finished_summary()?
         .context("the export stage has not run (evpilot run runs it before sil)")?;
     let blob = run_dir.join("export").join("model.evb");
-    let summary = sil(cfg, (&blob, Path::new(&export.checkpoint)), &eval::paper_cases(), &stage.dir)?;
+    let checkpoint = Path::new(&export.checkpoint);
+    let summary = sil(cfg, (&blob, checkpoint), &eval::paper_cases(), &FaultArgs::default(), &stage.dir)?;
     stage.finish(&summary)?;
     Ok(summary)
 }
@@ -280,6 +299,9 @@ pub struct ProcessSummary {
     pub late_steps: usize,
     /// Fraction of steps inside the control period.
     pub on_time_fraction: f64,
+    /// With faults injected: the flights judged by their pass criteria.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub faults: Option<FaultReport>,
 }
 
 /// Flies the blob at `blob_path` with the companion binary `companion` in the process-level loop on
@@ -290,9 +312,14 @@ pub fn sil_process(
     cases: &[eval::EvalCase],
     companion: &Path,
     (real_time, protocol): (bool, FcProtocol),
+    faults: &FaultArgs,
     out: &Path,
 ) -> Result<ProcessSummary> {
+    // Bad flags fail here, before the first flight.
+    faults.process(0)?;
+    let verdicts = Mutex::new(Vec::new());
     let model = EnvModel::new(cfg.sim.clone())?;
+    let period_ms = (model.quad.control_dt_s * 1000.0).round() as u32;
     let state = EventPilot::load(checkpoint)?.student().cfg.state;
     let state_inputs = serde_json::to_value(state)?.as_str().unwrap_or_default().to_owned();
     let flights = Mutex::new(Vec::new());
@@ -304,13 +331,21 @@ pub fn sil_process(
             state_inputs: state_inputs.clone(),
             work_dir: out.join("flights").join(format!("forest-{:02}", case.index)),
             real_time,
-            faults: ProcessFaults::default(),
+            faults: faults.process(case.seed).map_err(|e| LearnError::Data { path: out.into(), why: e.to_string() })?,
             protocol,
             fc: cfg.fc,
         };
         let p = fly_process(&model, scenario, case.seed, &setup).map_err(learn_error)?;
+        if faults.any() {
+            let log =
+                std::fs::read(&p.log).map_err(|e| LearnError::Data { path: p.log.clone(), why: e.to_string() })?;
+            let records: Vec<_> = flight_log::records(&log).filter_map(Result::ok).collect();
+            let expected = Expected::of_process(&setup.faults, protocol, &cfg.fc, period_ms);
+            let verdict = expected.judge(&p.run, &records, &p.mav_modes, period_ms);
+            verdicts.lock().map_err(|_| poisoned(out))?.push((case.index, verdict));
+        }
         let (samples, stats) = (p.run.samples.clone(), p.run.stats);
-        flights.lock().map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?.push(p);
+        flights.lock().map_err(|_| poisoned(out))?.push(p);
         Ok((samples, stats))
     };
     let label = match protocol {
@@ -335,6 +370,7 @@ pub fn sil_process(
         steps,
         late_steps,
         on_time_fraction: if steps == 0 { 0.0 } else { 1.0 - late_steps as f64 / steps as f64 },
+        faults: faults.any().then(|| FaultReport::of(faults, verdicts)),
     })
 }
 
@@ -404,7 +440,7 @@ pub fn sil_sitl(
             .ok_or_else(|| LearnError::Data { path: out.into(), why: "no SITL bridge".into() })?;
         let (run, steps_s) = bridge.fly_events(&model, scenario, case.seed, pilot).map_err(learn_error)?;
         if record {
-            let mut m = measured.lock().map_err(|_| LearnError::Data { path: out.into(), why: "poisoned".into() })?;
+            let mut m = measured.lock().map_err(|_| poisoned(out))?;
             m.0.extend(steps_s);
             m.1.extend(&run.round_trip_s);
             m.2 += run.state_packets;
@@ -464,6 +500,9 @@ pub fn run(args: &SilArgs) -> Result<()> {
     let out = args.out.clone().unwrap_or_else(|| run_dir.join("sil-cli"));
     let cases = crate::teacher_cmd::eval_cases(&args.seeds, &args.density)?;
     if matches!(args.fc.as_str(), "betaflight-sitl" | "sitl-sim") {
+        if args.faults.any() {
+            bail!("fault injection runs in the MSP loops (in-process or --process), not through the SITL protocol");
+        }
         if args.process {
             bail!(
                 "--fc {} flies the blob in-process; the companion over the SITL's UART is not supported yet",
@@ -513,7 +552,8 @@ pub fn run(args: &SilArgs) -> Result<()> {
         let (protocol, dir) =
             if args.fc == "mavlink" { (FcProtocol::Mavlink, "process-mavlink") } else { (FcProtocol::Msp, "process") };
         let out = out.join(dir);
-        let s = sil_process(&cfg, (&blob, &checkpoint), &cases, &companion, (!args.no_real_time, protocol), &out)?;
+        let mode = (!args.no_real_time, protocol);
+        let s = sil_process(&cfg, (&blob, &checkpoint), &cases, &companion, mode, &args.faults, &out)?;
         write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&s)?.as_bytes())?;
         print!("{}:\n{}", s.fixed.policy, crate::teacher_cmd::summary_lines(&s.fixed));
         println!(
@@ -524,12 +564,18 @@ pub fn run(args: &SilArgs) -> Result<()> {
             s.steps,
             100.0 * s.on_time_fraction
         );
+        if let Some(f) = &s.faults {
+            print!("{}", f.text());
+        }
         println!("flight logs: {}/flights/forest-*/flight.evlog (evpilot log plot FILE)", out.display());
         return Ok(());
     }
-    let summary = sil(&cfg, (&blob, &checkpoint), &cases, &out)?;
+    let summary = sil(&cfg, (&blob, &checkpoint), &cases, &args.faults, &out)?;
     write_atomic(&out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
     print!("{}", summary_text(&summary));
+    if let Some(f) = &summary.faults {
+        print!("{}", f.text());
+    }
     println!("plots and trajectories: {}/fixed/, {}/float/", out.display(), out.display());
     Ok(())
 }
