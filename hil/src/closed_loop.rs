@@ -8,9 +8,11 @@
 
 use std::time::Instant;
 
+use evpilot_core::failsafe::FailsafeState;
+use evpilot_core::flight_log::{FLAG_LINK_UP, FLAG_SENT, FLAG_STATE_VALID, LogRecord, SetpointKind};
 use evpilot_core::mav::{MAX_FRAME_LEN, MavEndpoint, MavStats};
 use evpilot_core::msp::{self, Version};
-use evpilot_core::rc::RcMapper;
+use evpilot_core::rc::{RC_CHANNELS, RcMapper};
 use evpilot_core::{ActionScaling, CtbrCommand};
 use evpilot_sim::dynamics::{Ctbr, QuadState};
 use evpilot_sim::env::StepOutcome;
@@ -40,6 +42,10 @@ pub struct ClosedLoopRun {
     pub frames_bad: u32,
     /// Wall time of each policy step, s (the event policy's inference; empty for state policies).
     pub policy_step_s: Vec<f64>,
+    /// In-process event policies ([`fly_msp_events`]): one record per control period in the
+    /// companion's flight-log format (the policy always flies, since no companion failsafe runs
+    /// in-process, and its inputs are fresh every period); empty otherwise.
+    pub log: Vec<LogRecord>,
 }
 
 /// The normalised action a flight controller's CTBR output amounts to.
@@ -88,6 +94,8 @@ struct MspChain {
     arrived: Vec<u8>,
     dt_ms: u32,
     fc_modes: Vec<FcMode>,
+    /// The channels of the last frame sent.
+    rc_us: [u16; RC_CHANNELS],
 }
 
 impl MspChain {
@@ -101,10 +109,17 @@ impl MspChain {
             arrived: Vec::new(),
             dt_ms: (model.quad.control_dt_s * 1000.0).round() as u32,
             fc_modes: Vec::new(),
+            rc_us: [0; RC_CHANNELS],
         }
     }
 
-    fn finish(self, samples: Vec<Sample>, stats: EpisodeStats, policy_step_s: Vec<f64>) -> ClosedLoopRun {
+    fn finish(
+        self,
+        samples: Vec<Sample>,
+        stats: EpisodeStats,
+        policy_step_s: Vec<f64>,
+        log: Vec<LogRecord>,
+    ) -> ClosedLoopRun {
         let rx = self.fc.rx_stats();
         ClosedLoopRun {
             samples,
@@ -113,6 +128,7 @@ impl MspChain {
             frames_ok: rx.frames,
             frames_bad: rx.bad_checksums,
             policy_step_s,
+            log,
         }
     }
 }
@@ -144,7 +160,8 @@ impl Chain for MspChain {
         let now_ms = k * self.dt_ms;
         let scaling = &model.quad.scaling;
         let cmd = scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
-        let n = msp::encode_set_raw_rc(Version::V1, &self.mapper.of_command(&cmd), &mut self.frame).unwrap_or(0);
+        self.rc_us = self.mapper.of_command(&cmd);
+        let n = msp::encode_set_raw_rc(Version::V1, &self.rc_us, &mut self.frame).unwrap_or(0);
         self.arrived.clear();
         self.link.transmit(&self.frame[..n], now_ms, &mut self.arrived);
         self.fc.receive(&self.arrived, now_ms);
@@ -191,7 +208,7 @@ pub fn fly_msp(
 ) -> Result<ClosedLoopRun, SimError> {
     let mut chain = MspChain::new(model, fc, faults, seed);
     let (samples, stats) = fly_chain(&mut chain, model, scenario, policy)?;
-    Ok(chain.finish(samples, stats, Vec::new()))
+    Ok(chain.finish(samples, stats, Vec::new(), Vec::new()))
 }
 
 /// Result of a flight through MAVLink.
@@ -298,12 +315,15 @@ pub fn fly_msp_events(
     let mut cam = EventCamera::new(&model.cfg.camera, model.quad.control_dt_s, forest, env.quad(), camera_seed)?;
     let mut counts = vec![0u16; cam.spec().len()];
     policy.reset();
-    let (mut samples, mut substeps, mut policy_step_s) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut samples, mut substeps, mut policy_step_s, mut log) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for k in 0u32.. {
         let t0 = Instant::now();
         let action = policy.act(&counts, env.observation())?;
-        policy_step_s.push(t0.elapsed().as_secs_f64());
+        let step_s = t0.elapsed().as_secs_f64();
+        policy_step_s.push(step_s);
         let a = chain.apply(model, k, action, env.quad())?;
+        let events = counts.iter().map(|&c| u32::from(c)).sum();
+        log.push(period_record(model, &env, (k, chain.dt_ms), events, action, chain.rc_us, step_s)?);
         let before = *env.quad();
         substeps.clear();
         let step = fly_period(&mut env, model, a, &mut chain.fc, Some(&mut substeps))?;
@@ -313,7 +333,56 @@ pub fn fly_msp_events(
         }
         cam.step(&before, &substeps, &mut counts)?;
     }
-    Ok(chain.finish(samples, env.state().stats, policy_step_s))
+    Ok(chain.finish(samples, env.state().stats, policy_step_s, log))
+}
+
+/// Control period `k` (of `dt_ms`) of an in-process flight as the companion would log it: the state
+/// `env` is in, the stack's `events`, the policy's `action` and its command, the RC channels sent,
+/// and the policy step's time.
+fn period_record(
+    model: &EnvModel,
+    env: &Env,
+    (k, dt_ms): (u32, u32),
+    events: u32,
+    action: [f32; 4],
+    rc_us: [u16; RC_CHANNELS],
+    step_s: f64,
+) -> Result<LogRecord, SimError> {
+    let cmd = model.quad.scaling.command(action).map_err(|source| SimError::NonFiniteAction { env: 0, source })?;
+    let q = env.quad();
+    let f32s = |v: [f64; 3]| v.map(|x| x as f32);
+    let (p, v, a) = (q.pos_world_m, q.vel_world_mps, q.att_world_body);
+    // Roll, pitch, yaw of the body (FLU) in the world frame.
+    let rpy = [
+        (2.0 * (a.w * a.x + a.y * a.z)).atan2(1.0 - 2.0 * (a.x * a.x + a.y * a.y)),
+        (2.0 * (a.w * a.y - a.z * a.x)).clamp(-1.0, 1.0).asin(),
+        (2.0 * (a.w * a.z + a.x * a.y)).atan2(1.0 - 2.0 * (a.y * a.y + a.z * a.z)),
+    ];
+    let policy_us = (step_s * 1e6) as u32;
+    Ok(LogRecord {
+        // The companion's clock: period k runs on the tick that closes window k, (k + 1) periods in.
+        t_ms: (k + 1) * dt_ms,
+        step: k,
+        events,
+        events_rejected: 0,
+        events_age_ms: 0,
+        state_age_ms: 0,
+        failsafe: FailsafeState::Nominal,
+        fault: None,
+        setpoint: SetpointKind::Policy,
+        flags: FLAG_LINK_UP | FLAG_STATE_VALID | FLAG_SENT,
+        pos_world_m: f32s([p.x, p.y, p.z]),
+        vel_world_mps: f32s([v.x, v.y, v.z]),
+        rpy_rad: f32s(rpy),
+        cmd_world_mps: f32s(env.state().scenario.command_world_mps),
+        action,
+        thrust_mps2: cmd.thrust_mps2,
+        rate_rad_s: cmd.rate_rad_s,
+        rc_us,
+        policy_us,
+        work_us: policy_us,
+        late_us: 0,
+    })
 }
 
 #[cfg(test)]

@@ -578,7 +578,16 @@ pub fn fly_process(
     }
     drop(companion);
     let companion_output = std::fs::read_to_string(setup.work_dir.join("companion.out")).unwrap_or_default();
-    let run = ClosedLoopRun { samples, stats, fc_modes: modes.msp, frames_ok, frames_bad, policy_step_s: round_trip_s };
+    // The companion writes its own log (`ProcessRun::log`).
+    let run = ClosedLoopRun {
+        samples,
+        stats,
+        fc_modes: modes.msp,
+        frames_ok,
+        frames_bad,
+        policy_step_s: round_trip_s,
+        log: Vec::new(),
+    };
     Ok(ProcessRun { run, mav_modes: modes.mavlink, late_steps, hold_steps, log, companion_output })
 }
 

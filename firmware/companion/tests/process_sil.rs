@@ -258,6 +258,15 @@ fn the_companion_in_the_loop_flies_the_in_process_flight() {
         "fresh lockstep inputs never trip the failsafe"
     );
     assert!(records.iter().skip(1).all(|r| r.events > 0 || r.step < 2));
+    // The in-process loop logs the same periods as the companion: same stacks, state, actions and
+    // RC channels (the timing fields aside).
+    assert_eq!(reference.log.len(), records.len());
+    for (mine, theirs) in reference.log.iter().zip(&records) {
+        let same = |x: &LogRecord| (x.t_ms, x.step, x.events, x.pos_world_m, x.vel_world_mps, x.action, x.rc_us);
+        assert_eq!(same(mine), same(theirs), "step {}", mine.step);
+        let rpy = mine.rpy_rad.iter().zip(&theirs.rpy_rad).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(rpy < 1e-5, "step {}: attitude {rpy} rad apart", mine.step);
+    }
     // The end of the stream lets it print its summary and exit by itself.
     assert!(
         p.companion_output.starts_with(&format!("{} periods, ", records.len())),

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use anyhow::{Context, Result, bail};
-use evpilot_core::blob::Blob;
-use evpilot_core::flight_log;
+use evpilot_core::blob::{Blob, crc32};
+use evpilot_core::flight_log::{self, LogHeader, LogRecord, Protocol};
 use evpilot_export::student::fnv1a64;
 use evpilot_hil::HilError;
 use evpilot_hil::blob_pilot::BlobPilot;
@@ -198,6 +198,8 @@ pub fn sil(
     let period_ms = (model.quad.control_dt_s * 1000.0).round() as u32;
     let vector_obs = EventPilot::load(checkpoint)?.student().vector_obs_indices();
     let latencies = Mutex::new(Vec::new());
+    let control_hz = (1.0 / model.quad.control_dt_s).round() as u16;
+    let header = LogHeader { blob_crc: crc32(&bytes), control_hz, protocol: Protocol::Msp, start_unix_s: 0 };
 
     let bar = progress_bar(cases.len(), "sil: blob via MSP {bar:30} {pos}/{len} forests [{elapsed}]");
     let t0 = std::time::Instant::now();
@@ -208,6 +210,8 @@ pub fn sil(
         let run = fly_msp_events(&model, &cfg.fc, scenario, link, case.seed ^ faults.fault_seed, case.seed, &mut pilot)
             .map_err(learn_error)?;
         latencies.lock().map_err(|_| poisoned(out))?.extend(&run.policy_step_s);
+        let log = out.join("fixed").join("flights").join(format!("forest-{:02}.evlog", case.index));
+        write_flight_log(&log, &header, &run.log).map_err(|e| LearnError::Data { path: log, why: format!("{e:#}") })?;
         if faults.any() {
             let verdict = Expected::of_link(&link, &cfg.fc, period_ms).judge(&run, &[], &[], period_ms);
             verdicts.lock().map_err(|_| poisoned(out))?.push((case.index, verdict));
@@ -244,6 +248,16 @@ pub fn sil(
         float_wall_s,
         faults: faults.any().then(|| FaultReport::of(faults, verdicts)),
     })
+}
+
+/// Writes a flight log in the companion's format: `header`, then `records`.
+fn write_flight_log(path: &Path, header: &LogHeader, records: &[LogRecord]) -> Result<()> {
+    let mut bytes = header.encode().to_vec();
+    records.iter().for_each(|r| bytes.extend_from_slice(&r.encode()));
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    write_atomic(path, &bytes)
 }
 
 fn poisoned(out: &Path) -> LearnError {
@@ -580,5 +594,6 @@ pub fn run(args: &SilArgs) -> Result<()> {
         print!("{}", f.text());
     }
     println!("plots and trajectories: {}/fixed/, {}/float/", out.display(), out.display());
+    println!("flight logs of the blob: {}/fixed/flights/forest-*.evlog (evpilot log plot FILE)", out.display());
     Ok(())
 }
