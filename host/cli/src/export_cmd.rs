@@ -563,6 +563,18 @@ mod tests {
         s.checkpoint().save(path).unwrap();
     }
 
+    /// The tiny student saved in a fresh directory `<tmp>/<name>-<pid>/`: the directory, the
+    /// trainer's pilot and the weights the exporter reads.
+    fn tiny_student(name: &str) -> (PathBuf, EventPilot, Weights) {
+        let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("student.safetensors");
+        saved_student(&path);
+        let pilot = EventPilot::load(&path).unwrap();
+        let weights = Weights::from_safetensors(&std::fs::read(&path).unwrap()).unwrap();
+        (dir, pilot, weights)
+    }
+
     fn random_step(rng: &mut ChaCha8Rng) -> (Vec<u16>, Vec<f32>) {
         let counts = (0..HWC.iter().product::<usize>())
             .map(|_| if rng.random_bool(0.3) { rng.random_range(0..12) } else { 0 })
@@ -573,12 +585,7 @@ mod tests {
 
     #[test]
     fn the_exported_graph_is_the_trainers_network_and_the_blob_follows_it() {
-        let dir = std::env::temp_dir().join(format!("evpilot-export-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("student.safetensors");
-        saved_student(&path);
-        let mut pilot = EventPilot::load(&path).unwrap();
-        let weights = Weights::from_safetensors(&std::fs::read(&path).unwrap()).unwrap();
+        let (dir, mut pilot, weights) = tiny_student("evpilot-export");
         let graph = student_graph(&weights, &student_arch(pilot.student()), &ChannelSplit::default()).unwrap().graph;
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let episodes: Vec<Vec<(Vec<u16>, Vec<f32>)>> =
@@ -679,12 +686,7 @@ mod tests {
     /// the same recurrent episodes (groups interleaved, so every weight that follows is reordered).
     #[test]
     fn channel_groups_leave_the_network_as_it_was() {
-        let dir = std::env::temp_dir().join(format!("evpilot-export-split-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("student.safetensors");
-        saved_student(&path);
-        let pilot = EventPilot::load(&path).unwrap();
-        let weights = Weights::from_safetensors(&std::fs::read(&path).unwrap()).unwrap();
+        let (dir, pilot, weights) = tiny_student("evpilot-export-split");
         let arch = student_arch(pilot.student());
         let plain = student_graph(&weights, &arch, &ChannelSplit::default()).unwrap();
         assert!(!plain.expanded.is_empty(), "the tiny student has expansions");
