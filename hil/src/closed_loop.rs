@@ -323,7 +323,8 @@ pub fn fly_msp_events(
         policy_step_s.push(step_s);
         let a = chain.apply(model, k, action, env.quad())?;
         let events = counts.iter().map(|&c| u32::from(c)).sum();
-        log.push(period_record(model, &env, (k, chain.dt_ms), events, action, chain.rc_us, step_s)?);
+        let link_up = chain.fc.mode() == FcMode::Rc;
+        log.push(period_record(model, &env, (k, chain.dt_ms), (events, link_up), action, chain.rc_us, step_s)?);
         let before = *env.quad();
         substeps.clear();
         let step = fly_period(&mut env, model, a, &mut chain.fc, Some(&mut substeps))?;
@@ -337,13 +338,14 @@ pub fn fly_msp_events(
 }
 
 /// Control period `k` (of `dt_ms`) of an in-process flight as the companion would log it: the state
-/// `env` is in, the stack's `events`, the policy's `action` and its command, the RC channels sent,
-/// and the policy step's time.
+/// `env` is in, the stack's `events`, whether the link is up (the FC flies on RC, so the companion
+/// would hear its replies), the policy's `action` and its command, the RC channels sent, and the
+/// policy step's time.
 fn period_record(
     model: &EnvModel,
     env: &Env,
     (k, dt_ms): (u32, u32),
-    events: u32,
+    (events, link_up): (u32, bool),
     action: [f32; 4],
     rc_us: [u16; RC_CHANNELS],
     step_s: f64,
@@ -370,7 +372,7 @@ fn period_record(
         failsafe: FailsafeState::Nominal,
         fault: None,
         setpoint: SetpointKind::Policy,
-        flags: FLAG_LINK_UP | FLAG_STATE_VALID | FLAG_SENT,
+        flags: FLAG_STATE_VALID | FLAG_SENT | if link_up { FLAG_LINK_UP } else { 0 },
         pos_world_m: f32s([p.x, p.y, p.z]),
         vel_world_mps: f32s([v.x, v.y, v.z]),
         rpy_rad: f32s(rpy),

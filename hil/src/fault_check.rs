@@ -71,29 +71,36 @@ impl Expected {
     /// failsafe (the harness's companion config) and the FC settings `fc`, at `period_ms`.
     pub fn of_process(f: &ProcessFaults, protocol: FcProtocol, fc: &FcSettings, period_ms: u32) -> Self {
         let stale = FailsafeConfig::default();
-        let companion =
-            |at_ms: u32, limit_ms: u32| Expected::CompanionFailsafe { at_ms, within_ms: limit_ms + 2 * period_ms };
+        let slack = period_ms.saturating_mul(2);
+        let companion = |at_ms: u32, limit_ms: u32| Expected::CompanionFailsafe {
+            at_ms,
+            within_ms: limit_ms.saturating_add(slack),
+        };
         let link_loss_ms = match protocol {
             FcProtocol::Msp => fc.rx_loss_ms,
             FcProtocol::Mavlink => fc.offboard_loss_ms,
         };
-        // Late datagrams arrive stale once their delay reaches the limit (every period late).
-        let late = f.delay_events.filter(|d| d.periods.max(1) * period_ms >= stale.stale_events_ms && d.prob >= 1.0);
+        // Late events belong to a past window and are rejected: with every period late, the camera
+        // is as good as frozen. (Some periods late is jitter; enough of them in a row would trip the
+        // failsafe and fail the criterion.)
+        let late = f.delay_events.filter(|d| d.prob >= 1.0);
         earliest([
             f.freeze_camera_at_ms.map(|t| companion(t, stale.stale_events_ms)),
             f.stop_state_at_ms.map(|t| companion(t, stale.stale_state_ms)),
             late.map(|d| companion(d.from_ms, stale.stale_events_ms)),
-            f.cut_link_at_ms.map(|t| Expected::FcFailsafe { at_ms: t, within_ms: link_loss_ms + 2 * period_ms }),
+            f.cut_link_at_ms.map(|t| Expected::FcFailsafe { at_ms: t, within_ms: link_loss_ms.saturating_add(slack) }),
         ])
     }
 
     /// What the in-process link faults `f` should cause with the FC settings `fc`, at `period_ms`.
     pub fn of_link(f: &LinkFaults, fc: &FcSettings, period_ms: u32) -> Self {
-        earliest([f.cut_at_ms.map(|t| Expected::FcFailsafe { at_ms: t, within_ms: fc.rx_loss_ms + 2 * period_ms })])
+        let within_ms = fc.rx_loss_ms.saturating_add(period_ms.saturating_mul(2));
+        earliest([f.cut_at_ms.map(|t| Expected::FcFailsafe { at_ms: t, within_ms })])
     }
 
     /// The verdict on `run` (and, in the process-level loop, the companion's log `records` and the
-    /// MAVLink FC's modes), at `period_ms`.
+    /// MAVLink FC's modes, read when `run` has no MSP FC modes), at `period_ms`. A failsafe of any
+    /// kind before the fault's onset fails a disruptive fault's flight.
     pub fn judge(
         &self,
         run: &ClosedLoopRun,
@@ -101,19 +108,23 @@ impl Expected {
         mav_modes: &[MavFcMode],
         period_ms: u32,
     ) -> Verdict {
-        let at = |k: usize| k as u32 * period_ms;
-        // Flight time of a record: its tick closes the window that ends at `t_ms`.
-        let companion =
-            records.iter().find(|r| r.setpoint != SetpointKind::Policy).map(|r| r.t_ms.saturating_sub(period_ms));
-        let fc = run
-            .fc_modes
+        let at = |k: usize| (k as u32).saturating_mul(period_ms);
+        // When each failsafe engaged, flight time: a record's tick closes the window that ends at
+        // `t_ms`; a mode is the FC's after step `k`.
+        let companion: Vec<u32> = records
             .iter()
-            .position(|&m| matches!(m, FcMode::FailsafeStage1 | FcMode::FailsafeStage2))
-            .map(at)
-            .or_else(|| mav_modes.iter().position(|&m| m == MavFcMode::Land).map(at));
+            .filter(|r| r.setpoint != SetpointKind::Policy)
+            .map(|r| r.t_ms.saturating_sub(period_ms))
+            .collect();
+        let failsafe: Vec<bool> = if run.fc_modes.is_empty() {
+            mav_modes.iter().map(|&m| m == MavFcMode::Land).collect()
+        } else {
+            run.fc_modes.iter().map(|&m| matches!(m, FcMode::FailsafeStage1 | FcMode::FailsafeStage2)).collect()
+        };
+        let fc: Vec<u32> = failsafe.iter().enumerate().filter(|&(_, &on)| on).map(|(k, _)| at(k)).collect();
         let in_box = !matches!(run.stats.done, Some(DoneReason::Wall | DoneReason::Ceiling));
         let flown_ms = at(run.samples.len());
-        let first = [companion, fc].into_iter().flatten().min();
+        let first = companion.iter().chain(&fc).copied().min();
         let (engaged, at_ms, within_ms) = match *self {
             Expected::Harmless => {
                 return Verdict {
@@ -124,14 +135,20 @@ impl Expected {
                     passed: first.is_none(),
                 };
             }
-            Expected::CompanionFailsafe { at_ms, within_ms } => (companion, at_ms, within_ms),
-            Expected::FcFailsafe { at_ms, within_ms } => (fc, at_ms, within_ms),
+            Expected::CompanionFailsafe { at_ms, within_ms } => (&companion, at_ms, within_ms),
+            Expected::FcFailsafe { at_ms, within_ms } => (&fc, at_ms, within_ms),
         };
-        let engaged_after_ms = engaged.filter(|&t| t >= at_ms).map(|t| t - at_ms);
+        // A failsafe before the fault is a failure of its own.
+        let early = first.is_some_and(|t| t < at_ms);
+        let engaged_after_ms = engaged.iter().find(|&&t| t >= at_ms).map(|&t| t - at_ms);
         // A flight that ended before the fault's deadline without a failsafe cannot be judged: it
         // counts as harmless until its end.
-        let reached = engaged_after_ms.is_some() || at_ms + within_ms < flown_ms;
-        let passed = if reached { engaged_after_ms.is_some_and(|d| d <= within_ms) && in_box } else { first.is_none() };
+        let reached = early || engaged_after_ms.is_some() || at_ms.saturating_add(within_ms) < flown_ms;
+        let passed = if reached {
+            !early && engaged_after_ms.is_some_and(|d| d <= within_ms) && in_box
+        } else {
+            first.is_none()
+        };
         Verdict { expected: *self, engaged_after_ms, in_box, reached, passed }
     }
 }
@@ -154,6 +171,12 @@ mod tests {
         // The earliest fault decides: the cut link at 300 ms before the frozen camera at 500 ms.
         let both = ProcessFaults { cut_link_at_ms: Some(300), ..frozen };
         assert_eq!(p(both), Expected::FcFailsafe { at_ms: 300, within_ms: 190 });
+        let every = EventDelay { from_ms: 300, periods: 1, prob: 1.0 };
+        assert_eq!(
+            p(ProcessFaults { delay_events: Some(every), ..ProcessFaults::default() }),
+            Expected::CompanionFailsafe { at_ms: 300, within_ms: 100 },
+            "every period one late: no fresh events at all"
+        );
         let late = EventDelay { from_ms: 200, periods: 4, prob: 1.0 };
         assert_eq!(
             p(ProcessFaults { delay_events: Some(late), ..ProcessFaults::default() }),

@@ -17,7 +17,7 @@ use evpilot_core::rc::{ActualRates, Channel, ThrottleMap, deflection_of_us};
 use evpilot_sim::dynamics::{Ctbr, QuadModel, QuadState};
 use evpilot_sim::math::Vec3;
 
-use crate::rate_pid::{InnerLoop, RatePid, RatePidGains};
+use crate::rate_pid::{InnerLoop, MOTORS_OFF, RatePid, RatePidGains};
 
 /// Parameters of the simulated flight controller.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -112,16 +112,11 @@ impl SimulatedFc {
         self.cfg.order.iter().position(|&c| c == which).map_or(1500, |i| self.channels[i])
     }
 
-    /// Motors at their minimum.
-    const OFF: Ctbr<f64> = Ctbr { thrust_mps2: 0.0, rate_body_rad_s: Vec3 { x: 0.0, y: 0.0, z: 0.0 } };
-
     /// The command the flight controller applies from `now_ms` on to a vehicle in state `quad`: the
     /// setpoint its rate loop flies for the period ([`InnerLoop`]).
     pub fn update(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Ctbr<f64> {
         let out = self.setpoint_at(now_ms, quad);
-        if out == Self::OFF {
-            self.rate.reset();
-        }
+        self.rate.follow(&out);
         out
     }
 
@@ -143,9 +138,9 @@ impl SimulatedFc {
         };
         let high = |us: u16| us > 1700;
         match self.mode {
-            FcMode::WaitingForRx | FcMode::FailsafeStage2 => Self::OFF,
+            FcMode::WaitingForRx | FcMode::FailsafeStage2 => MOTORS_OFF,
             FcMode::FailsafeStage1 => self.level(quad, self.cfg.failsafe_throttle_us),
-            FcMode::Rc if !high(self.channel(Channel::Arm)) => Self::OFF,
+            FcMode::Rc if !high(self.channel(Channel::Arm)) => MOTORS_OFF,
             FcMode::Rc if high(self.channel(Channel::Angle)) => self.level(quad, self.channel(Channel::Throttle)),
             FcMode::Rc => {
                 let r = &self.cfg.rates;

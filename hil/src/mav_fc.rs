@@ -17,7 +17,7 @@ use evpilot_core::mav::{MavDecoder, MavMessage, MavStats};
 use evpilot_sim::dynamics::{Ctbr, QuadModel, QuadState};
 use evpilot_sim::math::{Quat, Vec3};
 
-use crate::rate_pid::{InnerLoop, RatePid, RatePidGains};
+use crate::rate_pid::{InnerLoop, MOTORS_OFF, RatePid, RatePidGains};
 
 /// `SET_ATTITUDE_TARGET.type_mask`: attitude ignored.
 const MASK_ATTITUDE_IGNORE: u8 = 128;
@@ -146,14 +146,9 @@ impl SimulatedMavFc {
     /// The command the flight controller applies at `now_ms` to a vehicle in state `quad`.
     pub fn update(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Ctbr<f64> {
         let out = self.setpoint_at(now_ms, quad);
-        if out == Self::OFF {
-            self.rate.reset();
-        }
+        self.rate.follow(&out);
         out
     }
-
-    /// Motors at their minimum.
-    const OFF: Ctbr<f64> = Ctbr { thrust_mps2: 0.0, rate_body_rad_s: Vec3 { x: 0.0, y: 0.0, z: 0.0 } };
 
     fn setpoint_at(&mut self, now_ms: u32, quad: &QuadState<f64>) -> Ctbr<f64> {
         let fresh = self.last_setpoint_ms.is_some_and(|t| now_ms.saturating_sub(t) <= self.cfg.offboard_loss_ms);
@@ -165,7 +160,7 @@ impl SimulatedMavFc {
         };
         let up = Vec3::new(0.0, 0.0, 1.0);
         match (self.mode, self.setpoint) {
-            (MavFcMode::WaitingForSetpoints | MavFcMode::Disarmed, _) | (MavFcMode::Offboard, None) => Self::OFF,
+            (MavFcMode::WaitingForSetpoints | MavFcMode::Disarmed, _) | (MavFcMode::Offboard, None) => MOTORS_OFF,
             (MavFcMode::Land, _) => {
                 Ctbr { thrust_mps2: self.cfg.land_thrust_mps2, rate_body_rad_s: self.align(quad, up) }
             }

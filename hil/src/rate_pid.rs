@@ -39,6 +39,9 @@ impl RatePidGains {
     }
 }
 
+/// A flight controller's output with the motors off (disarmed, or zero thrust and rates).
+pub const MOTORS_OFF: Ctbr<f64> = Ctbr { thrust_mps2: 0.0, rate_body_rad_s: Vec3 { x: 0.0, y: 0.0, z: 0.0 } };
+
 /// The rate PID's state between substeps.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RatePid {
@@ -47,16 +50,26 @@ pub struct RatePid {
     integral_rad: [f64; 3],
     /// The gyro rate of the previous substep, rad/s.
     prev_gyro_rad_s: Option<[f64; 3]>,
+    /// The motors are off: nothing is integrated or remembered.
+    idle: bool,
 }
 
 impl RatePid {
     /// A PID with `gains`, at rest.
     pub fn new(gains: RatePidGains) -> Self {
-        Self { gains, integral_rad: [0.0; 3], prev_gyro_rad_s: None }
+        Self { gains, integral_rad: [0.0; 3], prev_gyro_rad_s: None, idle: false }
     }
 
-    /// Clears the integral and the derivative's history (on disarm).
-    pub fn reset(&mut self) {
+    /// Takes the FC's output `out` for the coming period: with the motors off ([`MOTORS_OFF`]) the
+    /// PID stays at rest (no integral, no derivative history) until they run again.
+    pub fn follow(&mut self, out: &Ctbr<f64>) {
+        self.idle = *out == MOTORS_OFF;
+        if self.idle {
+            self.reset();
+        }
+    }
+
+    fn reset(&mut self) {
         self.integral_rad = [0.0; 3];
         self.prev_gyro_rad_s = None;
     }
@@ -74,7 +87,8 @@ impl RatePid {
             alpha[axis] = g.p_per_s[axis] * e;
             if g.i_per_s2[axis] != 0.0 {
                 let limit_rad = g.i_limit_rad_s2 / g.i_per_s2[axis].abs();
-                self.integral_rad[axis] = (self.integral_rad[axis] + e * dt_s).clamp(-limit_rad, limit_rad);
+                // `max`/`min` rather than `clamp`, which panics on a negative or NaN limit.
+                self.integral_rad[axis] = (self.integral_rad[axis] + e * dt_s).max(-limit_rad).min(limit_rad);
                 alpha[axis] += g.i_per_s2[axis] * self.integral_rad[axis];
             }
             if g.d[axis] != 0.0
@@ -84,6 +98,9 @@ impl RatePid {
             }
         }
         self.prev_gyro_rad_s = Some(measured);
+        if self.idle {
+            self.reset();
+        }
         model.mix_rad_s(quad, cmd.thrust_mps2, Vec3::new(alpha[0], alpha[1], alpha[2]))
     }
 }
@@ -155,6 +172,25 @@ mod tests {
             pid.rotors_rad_s(m, &huge, &q, m.substep_s);
         }
         assert!((pid.integral_rad[0] * 20.0 - 3.0).abs() < 1e-9, "{:?}", pid.integral_rad);
+    }
+
+    #[test]
+    fn with_the_motors_off_nothing_winds_up() {
+        let env = model();
+        let m = &env.quad;
+        let mut pid = RatePid::new(RatePidGains { i_per_s2: [20.0; 3], d: [0.1; 3], ..RatePidGains::of_simulator(m) });
+        let q = m.hover_state([0.0, 0.0, 50.0], 0.0);
+        let mut tilted = q;
+        tilted.omega_body_rad_s = Vec3::new(1.0, 0.0, 0.0);
+        pid.follow(&MOTORS_OFF);
+        for s in [&q, &tilted, &q] {
+            pid.rotors_rad_s(m, &MOTORS_OFF, s, m.substep_s);
+        }
+        assert_eq!((pid.integral_rad, pid.prev_gyro_rad_s), ([0.0; 3], None), "at rest after a period off");
+        let fly = Ctbr { thrust_mps2: 9.81, rate_body_rad_s: Vec3::new(0.5, 0.0, 0.0) };
+        pid.follow(&fly);
+        pid.rotors_rad_s(m, &fly, &q, m.substep_s);
+        assert!(pid.integral_rad[0] > 0.0 && pid.prev_gyro_rad_s.is_some(), "armed again, it integrates");
     }
 
     #[test]

@@ -11,7 +11,8 @@ use std::collections::BTreeMap;
 use crate::graph::{NodeId, Ranges};
 
 /// The widest range a group may span, as a multiple of its narrowest channel's: every channel then
-/// keeps at least 256 / 8 = 32 steps of its group's grid.
+/// keeps at least 256 / 8 = 32 steps of its group's grid (but in the groups that alignment widens
+/// and in the last group of a block that needs more than [`MAX_GROUPS`]).
 pub const GROUP_SPREAD: f32 = 8.0;
 
 /// At most this many groups per block (the last one takes every channel left).
@@ -70,6 +71,15 @@ impl ChannelSplit {
     }
 }
 
+/// The narrower of two widths, a zero width (a channel that needs no grid) not counting.
+fn narrower(a: f32, b: f32) -> f32 {
+    match (a > 0.0, b > 0.0) {
+        (true, true) => a.min(b),
+        (true, false) => a,
+        _ => b,
+    }
+}
+
 /// The width of `[lo, hi]` widened to include 0 (as its int8 grid covers it).
 fn width(lo: f32, hi: f32) -> f32 {
     hi.max(0.0) - lo.min(0.0)
@@ -101,13 +111,13 @@ pub fn channel_groups(tensors: &[(&[f32], &[f32])], spread: f32, max_groups: usi
             && (starts.len() + 1 >= max_groups
                 || bounds.iter().enumerate().all(|(t, &(lo, hi, narrowest))| {
                     let (clo, chi) = range(t, c);
+                    let narrowest = narrower(narrowest, chi - clo);
                     narrowest == 0.0 || hi.max(chi) - lo.min(clo) <= spread * narrowest
                 }));
         if fits {
             for (t, b) in bounds.iter_mut().enumerate() {
                 let (clo, chi) = range(t, c);
-                let narrowest = if b.2 == 0.0 { chi - clo } else { b.2 };
-                *b = (b.0.min(clo), b.1.max(chi), narrowest);
+                *b = (b.0.min(clo), b.1.max(chi), narrower(b.2, chi - clo));
             }
         } else {
             if pos > 0 {
@@ -173,6 +183,10 @@ mod tests {
         assert_eq!(channel_groups(&[(&lo, &hi), (&lo2, &hi2)], 8.0, 1, 1), vec![vec![0, 1, 2]]);
         // Aligned to 2 channels, the first group takes the next narrowest.
         assert_eq!(channel_groups(&[(&lo, &hi), (&lo2, &hi2)], 8.0, 4, 2), vec![vec![0, 1], vec![2]]);
+        // The narrowest channel of the second tensor counts, though the first orders the channels:
+        // channel 1 is wide in the first and narrow in the second, so it cannot join channel 0.
+        let (lo4, hi4) = ([-5.0f32, -0.05, -0.05], [5.0f32, 0.05, 0.05]);
+        assert_eq!(channel_groups(&[(&lo, &hi), (&lo4, &hi4)], 8.0, 4, 1), vec![vec![0], vec![1, 2]]);
         // Never-seen channels (empty ranges) join the narrowest group.
         let (lo3, hi3) = ([f32::INFINITY, -1.0], [f32::NEG_INFINITY, 1.0]);
         assert_eq!(channel_groups(&[(&lo3, &hi3)], 8.0, 4, 1), vec![vec![0, 1]]);

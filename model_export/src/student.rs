@@ -39,8 +39,9 @@ pub enum StudentError {
     /// The architecture does not fit together.
     #[error(transparent)]
     Graph(#[from] GraphError),
-    /// A block's channel groups are not a partition of its expanded channels.
-    #[error("block `{0}`: its channel groups do not cover each expanded channel once")]
+    /// A block's channel groups are not a partition of its expanded channels, or the layers after
+    /// them do not take that many channels.
+    #[error("`{0}`: the channel groups do not cover each expanded channel once, or do not fit this layer")]
     Split(String),
 }
 
@@ -210,6 +211,9 @@ impl Builder<'_> {
         inputs: &[usize],
     ) -> Result<NodeId, StudentError> {
         let Folded { shape, w, b } = self.folded(prefix)?;
+        if !inputs.is_empty() && (inputs.len() != shape[1] || groups != 1) {
+            return Err(StudentError::Split(prefix.into()));
+        }
         let w = if inputs.is_empty() { w } else { w.chunks(shape[1]).flat_map(|row| reordered(row, inputs)).collect() };
         let (k, pad) = ([shape[2], shape[3]], [shape[2] / 2, shape[3] / 2]);
         Ok(self.g.conv(x, w, b, k, [stride; 2], pad, groups, false)?)
@@ -236,6 +240,9 @@ impl Builder<'_> {
         let w = self.w.get(&format!("{prefix}.weight"))?.1;
         let b = self.w.get(&format!("{prefix}.bias"))?.1;
         let n_in = w.len() / b.len().max(1);
+        if (!inputs.is_empty() && inputs.len() != n_in) || (!outputs.is_empty() && outputs.len() != b.len()) {
+            return Err(StudentError::Split(prefix.into()));
+        }
         let w: Vec<f32> = w.chunks(n_in.max(1)).flat_map(|row| reordered(row, inputs)).collect();
         let w = if outputs.is_empty() { w } else { take_rows(&w, b.len(), outputs) };
         Ok(self.g.fc(x, w, reordered(b, outputs), relu)?)

@@ -701,20 +701,44 @@ mod tests {
         assert_eq!(more, plain.expanded.len() * 8, "two more expansions, SiLUs, depthwise and concats per block");
 
         let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let episodes: Vec<Vec<(Vec<u16>, Vec<f32>)>> =
+            (0..3).map(|_| (0..8).map(|_| random_step(&mut rng)).collect()).collect();
         let events = |c: &[u16]| c.iter().map(|&v| f32::from(v)).collect::<Vec<f32>>();
-        let mut worst = 0.0f32;
-        for _ in 0..3 {
+        let (mut worst, mut ranges, mut float) = (0.0f32, Ranges::new(&graph), Vec::new());
+        for ep in &episodes {
             let (mut a, mut b) = (plain.graph.initial_state(), graph.initial_state());
-            for _ in 0..8 {
-                let (counts, obs) = random_step(&mut rng);
-                let inputs = [&events(&counts)[..], &pilot.student().deployed_vector(&obs)];
+            for (counts, obs) in ep {
+                let inputs = [&events(counts)[..], &pilot.student().deployed_vector(obs)];
                 let want = &plain.graph.run(&inputs, &mut a).unwrap()[plain.graph.output];
-                let got = &graph.run(&inputs, &mut b).unwrap()[graph.output];
+                let values = graph.run(&inputs, &mut b).unwrap();
+                let got = &values[graph.output];
                 worst = got.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
+                float.push([got[0], got[1], got[2], got[3]]);
+                ranges.observe(&values);
             }
         }
         // Float rounding only (sums in another order); a misplaced channel moves actions by ~0.1.
         assert!(worst < 1e-5, "split vs plain {worst}");
+
+        // Its blob (the groups' concatenations included) through the deployed step, within the bound
+        // of the unsplit one.
+        let bytes = evpilot_export::lower::lower(&graph, &ranges, 1).unwrap();
+        let blob = Blob::parse(&bytes).unwrap();
+        let mut arena = vec![0i8; blob.arena_len];
+        let scaling = EnvModel::new(Default::default()).unwrap().quad.scaling;
+        let mut policy = Policy::new(blob, &mut arena, scaling).unwrap();
+        let mut scratch = vec![0i8; HWC.iter().product()];
+        let mut worst = 0.0f32;
+        for (ep, want) in episodes.iter().zip(float.chunks(8)) {
+            policy.reset();
+            for ((counts, obs), want) in ep.iter().zip(want) {
+                let v = pilot.student().deployed_vector(obs);
+                let (a, _) =
+                    policy.step(counts, &mut scratch, [v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]).unwrap();
+                worst = a.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
+            }
+        }
+        assert!(worst < 0.1, "worst |fixed − float| {worst}");
 
         // Groups that miss a channel are refused.
         let mut bad = interleaved(&plain.expanded[0]);

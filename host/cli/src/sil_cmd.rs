@@ -356,7 +356,9 @@ pub fn sil_process(
         if faults.any() {
             let log =
                 std::fs::read(&p.log).map_err(|e| LearnError::Data { path: p.log.clone(), why: e.to_string() })?;
-            let records: Vec<_> = flight_log::records(&log).filter_map(Result::ok).collect();
+            let records = flight_log::records(&log)
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| LearnError::Data { path: p.log.clone(), why: format!("{e:?}") })?;
             let expected = Expected::of_process(&setup.faults, protocol, &cfg.fc, period_ms);
             let verdict = expected.judge(&p.run, &records, &p.mav_modes, period_ms);
             verdicts.lock().map_err(|_| poisoned(out))?.push((case.index, verdict));

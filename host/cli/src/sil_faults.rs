@@ -59,7 +59,9 @@ impl FaultArgs {
         (f != LinkFaults::default()).then_some(f)
     }
 
-    fn check_probabilities(&self) -> Result<()> {
+    /// Probabilities in [0, 1]; fault times after the start (at 0 the companion would never see its
+    /// first state, and the loop would never start).
+    fn check(&self) -> Result<()> {
         for (flag, p) in [
             ("--drop-bytes", self.drop_bytes),
             ("--corrupt-bytes", self.corrupt_bytes),
@@ -69,12 +71,20 @@ impl FaultArgs {
                 bail!("{flag} {p}: a probability in [0, 1]");
             }
         }
+        let times = [
+            ("--cut-link-at-ms", self.cut_link_at_ms),
+            ("--stop-state-at-ms", self.stop_state_at_ms),
+            ("--freeze-camera-at-ms", self.freeze_camera_at_ms),
+        ];
+        if let Some((flag, _)) = times.iter().find(|(_, t)| *t == Some(0)) {
+            bail!("{flag} 0: a fault time after the start, ≥ 1 ms");
+        }
         Ok(())
     }
 
     /// The in-process link's faults; refuses the process-level-only ones.
     pub fn in_process(&self) -> Result<LinkFaults> {
-        self.check_probabilities()?;
+        self.check()?;
         if self.process_only() {
             bail!("--drop-events, --delay-events, --stop-state-at-ms and --freeze-camera-at-ms need --process");
         }
@@ -84,7 +94,7 @@ impl FaultArgs {
     /// The process-level loop's faults for the forest seeded `forest_seed`; refuses byte faults (the
     /// PTY carries every byte).
     pub fn process(&self, forest_seed: u64) -> Result<ProcessFaults> {
-        self.check_probabilities()?;
+        self.check()?;
         if self.drop_bytes > 0.0 || self.corrupt_bytes > 0.0 {
             bail!("--drop-bytes and --corrupt-bytes are in-process faults (without --process)");
         }
@@ -201,5 +211,6 @@ mod tests {
         assert_eq!(d.process(1).unwrap().delay_events, Some(EventDelay { from_ms: 100, periods: 3, prob: 1.0 }));
         assert!(FaultArgs { delay_events: vec![100.0, 0.0, 1.0], ..FaultArgs::default() }.process(1).is_err());
         assert!(!FaultArgs::default().any());
+        assert!(FaultArgs { stop_state_at_ms: Some(0), ..FaultArgs::default() }.process(1).is_err());
     }
 }
