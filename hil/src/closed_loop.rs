@@ -438,7 +438,8 @@ mod tests {
         let run = fly(&FcSettings::default());
         let (stage1, stage2) = stages(&run);
         let cut = LinkFaults { cut_at_ms: Some(cut_ms), ..LinkFaults::default() };
-        let verdict = crate::fault_check::Expected::of_link(&cut, &FcSettings::default(), dt).judge(&run, &[], &[], dt);
+        let verdict =
+            crate::fault_check::Expected::of_link(&cut, &FcSettings::default(), dt).judge(&run, &[], (&[], &[]), dt);
         assert!(verdict.passed, "{verdict:?}");
         // The last frame arrived just before the cut; signal loss is declared 150 ms later, within one
         // control period.
@@ -557,7 +558,7 @@ mod tests {
         assert!(run.frames_ok < run.stats.steps, "some frames were lost");
         assert!(run.fc_modes.iter().all(|&m| m == FcMode::Rc), "isolated lost frames never trip the 150 ms failsafe");
         let verdict =
-            crate::fault_check::Expected::of_link(&faults, &FcSettings::default(), 20).judge(&run, &[], &[], 20);
+            crate::fault_check::Expected::of_link(&faults, &FcSettings::default(), 20).judge(&run, &[], (&[], &[]), 20);
         assert!(verdict.passed && verdict.engaged_after_ms.is_none(), "{verdict:?}");
     }
 }

@@ -98,10 +98,32 @@ impl Expected {
         earliest([f.cut_at_ms.map(|t| Expected::FcFailsafe { at_ms: t, within_ms })])
     }
 
-    /// The verdict on `run` (and, in the process-level loop, the companion's log `records` and the
-    /// MAVLink FC's modes, read when `run` has no MSP FC modes), at `period_ms`. A failsafe of any
-    /// kind before the fault's onset fails a disruptive fault's flight.
+    /// The verdict on `run` (and, in the process-level loop, the companion's log `records`, the
+    /// MAVLink FC's modes, read when `run` has no MSP FC modes, and which steps had their events on
+    /// time), at `period_ms`. A failsafe of any kind before the fault's onset fails a disruptive
+    /// fault's flight; a harmless fault whose random losses left the camera stale for real expects
+    /// the companion's failsafe from then on.
     pub fn judge(
+        &self,
+        run: &ClosedLoopRun,
+        records: &[LogRecord],
+        (mav_modes, events_on_time): (&[MavFcMode], &[bool]),
+        period_ms: u32,
+    ) -> Verdict {
+        // Random losses and delays can leave the camera stale for real: a run of steps without an
+        // event datagram on time as long as the stale limit calls for the companion's failsafe.
+        let stale_ms = FailsafeConfig::default().stale_events_ms;
+        let expected = match (*self, stale_run(events_on_time, stale_ms, period_ms)) {
+            (Expected::Harmless, Some(start)) => Expected::CompanionFailsafe {
+                at_ms: (start as u32).saturating_mul(period_ms),
+                within_ms: stale_ms.saturating_add(period_ms.saturating_mul(2)),
+            },
+            (e, _) => e,
+        };
+        expected.judge_expected(run, records, mav_modes, period_ms)
+    }
+
+    fn judge_expected(
         &self,
         run: &ClosedLoopRun,
         records: &[LogRecord],
@@ -153,6 +175,20 @@ impl Expected {
     }
 }
 
+/// The first step of the first run of steps without events on time long enough for their age to
+/// pass `stale_ms` (`stale_ms / period_ms + 1` steps), if any.
+fn stale_run(on_time: &[bool], stale_ms: u32, period_ms: u32) -> Option<usize> {
+    let need = (stale_ms / period_ms.max(1) + 1) as usize;
+    let mut run = 0;
+    for (k, &ok) in on_time.iter().enumerate() {
+        run = if ok { 0 } else { run + 1 };
+        if run == need {
+            return Some(k + 1 - need);
+        }
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -182,6 +218,9 @@ mod tests {
             p(ProcessFaults { delay_events: Some(late), ..ProcessFaults::default() }),
             Expected::CompanionFailsafe { at_ms: 200, within_ms: 100 }
         );
+        // Four steps in a row without events on time pass the 60 ms limit at 20 ms a step; three do not.
+        assert_eq!(stale_run(&[true, false, false, false, true, false, false, false, false], 60, 20), Some(5));
+        assert_eq!(stale_run(&[true, false, false, false, true], 60, 20), None);
         let lossy = LinkFaults { drop_prob: 0.01, corrupt_prob: 0.01, cut_at_ms: None };
         assert_eq!(Expected::of_link(&lossy, &fc, 20), Expected::Harmless);
     }

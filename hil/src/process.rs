@@ -128,6 +128,8 @@ pub struct ProcessRun {
     pub late_steps: usize,
     /// Ticks before the companion's first frame (the vehicle held in place).
     pub hold_steps: usize,
+    /// Per step flown: whether any of its event datagrams left on time (not lost, delayed or frozen).
+    pub events_on_time: Vec<bool>,
     /// The companion's flight log.
     pub log: PathBuf,
     /// What the companion printed on exit (its timing summary).
@@ -437,6 +439,7 @@ pub fn fly_process(
     let (mut events, mut bytes, mut substeps) = (Vec::new(), Vec::new(), Vec::new());
     let (mut samples, mut modes, mut round_trip_s) = (Vec::new(), FcModes::default(), Vec::new());
     let (mut late_steps, mut hold_steps, mut released) = (0, 0, false);
+    let mut events_on_time = Vec::new();
     let faults = setup.faults;
     let mut rng = ChaCha8Rng::seed_from_u64(faults.seed);
     // Event datagrams waiting, each with the tick before which it leaves.
@@ -488,6 +491,7 @@ pub fn fly_process(
                 tx.send_to(&datagram, &events_to).map_err(io("sending events"))?;
             }
         }
+        let mut on_time = false;
         if !after(faults.freeze_camera_at_ms, flown) {
             // This period's datagrams leave now or, delayed, `periods` ticks later.
             let release_us = match faults.delay_events {
@@ -507,9 +511,13 @@ pub fn fly_process(
                     Some(at) => late.push((at, bytes.clone())),
                     None => {
                         tx.send_to(&bytes, &events_to).map_err(io("sending events"))?;
+                        on_time = true;
                     }
                 }
             }
+        }
+        if released {
+            events_on_time.push(on_time);
         }
         tx.send_to(&encode_event_record(&EventRecord::Tick(t_us)), &events_to).map_err(io("sending the tick"))?;
         // The companion's answer to this tick.
@@ -588,7 +596,7 @@ pub fn fly_process(
         policy_step_s: round_trip_s,
         log: Vec::new(),
     };
-    Ok(ProcessRun { run, mav_modes: modes.mavlink, late_steps, hold_steps, log, companion_output })
+    Ok(ProcessRun { run, mav_modes: modes.mavlink, late_steps, hold_steps, events_on_time, log, companion_output })
 }
 
 /// The companion binary beside the running executable (`target/<profile>/`), if it was built.

@@ -112,7 +112,12 @@ fn a_frozen_camera_or_stale_state_engages_the_companions_failsafe_in_time() {
 
 /// The verdict of `evpilot_hil::fault_check` on a process-level flight with `faults`.
 fn judge(faults: &ProcessFaults, protocol: FcProtocol, p: &ProcessRun, records: &[LogRecord]) -> Verdict {
-    Expected::of_process(faults, protocol, &FcSettings::default(), 20).judge(&p.run, records, &p.mav_modes, 20)
+    Expected::of_process(faults, protocol, &FcSettings::default(), 20).judge(
+        &p.run,
+        records,
+        (&p.mav_modes, &p.events_on_time),
+        20,
+    )
 }
 
 /// A cut serial link: the flight controller's own signal-loss failsafe levels within a period of its

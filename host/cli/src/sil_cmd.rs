@@ -213,7 +213,7 @@ pub fn sil(
         let log = out.join("fixed").join("flights").join(format!("forest-{:02}.evlog", case.index));
         write_flight_log(&log, &header, &run.log).map_err(|e| LearnError::Data { path: log, why: format!("{e:#}") })?;
         if faults.any() {
-            let verdict = Expected::of_link(&link, &cfg.fc, period_ms).judge(&run, &[], &[], period_ms);
+            let verdict = Expected::of_link(&link, &cfg.fc, period_ms).judge(&run, &[], (&[], &[]), period_ms);
             verdicts.lock().map_err(|_| poisoned(out))?.push((case.index, verdict));
         }
         Ok((run.samples, run.stats))
@@ -360,7 +360,7 @@ pub fn sil_process(
                 .collect::<Result<Vec<_>, _>>()
                 .map_err(|e| LearnError::Data { path: p.log.clone(), why: format!("{e:?}") })?;
             let expected = Expected::of_process(&setup.faults, protocol, &cfg.fc, period_ms);
-            let verdict = expected.judge(&p.run, &records, &p.mav_modes, period_ms);
+            let verdict = expected.judge(&p.run, &records, (&p.mav_modes, &p.events_on_time), period_ms);
             verdicts.lock().map_err(|_| poisoned(out))?.push((case.index, verdict));
         }
         let (samples, stats) = (p.run.samples.clone(), p.run.stats);

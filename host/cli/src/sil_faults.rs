@@ -166,7 +166,12 @@ impl FaultReport {
 
     /// A few lines for the terminal.
     pub fn text(&self) -> String {
+        let kind = |v: &Verdict| std::mem::discriminant(&v.expected);
+        let mixed = self.verdicts.windows(2).any(|w| kind(&w[0].1) != kind(&w[1].1));
         let criterion = match self.verdicts.first().map(|(_, v)| v.expected) {
+            _ if mixed => "per flight: a failsafe in time where the faults left an input stale, none elsewhere; \
+                           each flight's in summary.json"
+                .to_owned(),
             Some(Expected::Harmless) | None => "no failsafe engaged".to_owned(),
             Some(Expected::CompanionFailsafe { within_ms, .. }) => {
                 format!("the companion's failsafe engaged within {within_ms} ms of the fault, the vehicle in the box")
