@@ -646,21 +646,8 @@ mod tests {
 
         // The blob through the deployed step, on the same episodes (calibrated on them).
         let bytes = evpilot_export::lower::lower(&graph, &ranges, 1).unwrap();
-        let blob = Blob::parse(&bytes).unwrap();
-        let mut arena = vec![0i8; blob.arena_len];
         let scaling = EnvModel::new(Default::default()).unwrap().quad.scaling;
-        let mut policy = Policy::new(blob, &mut arena, scaling).unwrap();
-        let mut scratch = vec![0i8; HWC.iter().product()];
-        let mut worst = 0.0f32;
-        for (ep, want) in episodes.iter().zip(float.chunks(8)) {
-            policy.reset();
-            for ((counts, obs), want) in ep.iter().zip(want) {
-                let v = pilot.student().deployed_vector(obs);
-                let (a, _) =
-                    policy.step(counts, &mut scratch, [v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]).unwrap();
-                worst = a.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
-            }
-        }
+        let worst = fixed_vs_float(&bytes, &episodes, pilot.student(), &float);
         // About 30 int8 layers with two recurrent ConvGRUs: measured 0.038 on this net (5 LSB of the
         // tanh output); the quick student's held-out figure is in docs/results.md.
         assert!(worst < 0.1, "worst |fixed − float| {worst}");
@@ -723,21 +710,7 @@ mod tests {
         // Its blob (the groups' concatenations included) through the deployed step, within the bound
         // of the unsplit one.
         let bytes = evpilot_export::lower::lower(&graph, &ranges, 1).unwrap();
-        let blob = Blob::parse(&bytes).unwrap();
-        let mut arena = vec![0i8; blob.arena_len];
-        let scaling = EnvModel::new(Default::default()).unwrap().quad.scaling;
-        let mut policy = Policy::new(blob, &mut arena, scaling).unwrap();
-        let mut scratch = vec![0i8; HWC.iter().product()];
-        let mut worst = 0.0f32;
-        for (ep, want) in episodes.iter().zip(float.chunks(8)) {
-            policy.reset();
-            for ((counts, obs), want) in ep.iter().zip(want) {
-                let v = pilot.student().deployed_vector(obs);
-                let (a, _) =
-                    policy.step(counts, &mut scratch, [v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]).unwrap();
-                worst = a.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
-            }
-        }
+        let worst = fixed_vs_float(&bytes, &episodes, pilot.student(), &float);
         assert!(worst < 0.1, "worst |fixed − float| {worst}");
 
         // Groups that miss a channel are refused.
@@ -746,6 +719,32 @@ mod tests {
         let err = student_graph(&weights, &arch, &ChannelSplit::from_groups([bad].into())).unwrap_err();
         assert!(matches!(err, evpilot_export::student::StudentError::Split(_)), "{err}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The largest |blob − float| action over `episodes` (8 steps each, `float` their float actions)
+    /// with the blob `bytes` through the deployed step, each episode from a fresh state.
+    fn fixed_vs_float(
+        bytes: &[u8],
+        episodes: &[Vec<(Vec<u16>, Vec<f32>)>],
+        student: &Student,
+        float: &[[f32; 4]],
+    ) -> f32 {
+        let blob = Blob::parse(bytes).unwrap();
+        let mut arena = vec![0i8; blob.arena_len];
+        let scaling = EnvModel::new(Default::default()).unwrap().quad.scaling;
+        let mut policy = Policy::new(blob, &mut arena, scaling).unwrap();
+        let mut scratch = vec![0i8; HWC.iter().product()];
+        let mut worst = 0.0f32;
+        for (ep, want) in episodes.iter().zip(float.chunks(8)) {
+            policy.reset();
+            for ((counts, obs), want) in ep.iter().zip(want) {
+                let v = student.deployed_vector(obs);
+                let (a, _) =
+                    policy.step(counts, &mut scratch, [v[0], v[1], v[2]], [v[3], v[4], v[5], v[6]], &v[7..]).unwrap();
+                worst = a.iter().zip(want).fold(worst, |m, (x, y)| m.max((x - y).abs()));
+            }
+        }
+        worst
     }
 
     /// The golden-vector file of `firmware/core/tests/golden.rs`: per step whether it starts a
