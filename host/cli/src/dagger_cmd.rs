@@ -121,6 +121,7 @@ pub fn dagger_stage(
         eval_student_to_dir(&model, from.label(), &dagger::student_path(&stage.dir), &stage.dir.join("eval"))?;
     let summary = OnlineTraining {
         train_wall_s: out.wall_s,
+        phases: out.phases,
         env_steps: out.env_steps,
         frames_rendered: frames,
         eval_wall_s,

@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use evpilot_learn::dataset::Dataset;
 use evpilot_learn::eval::EvalReport;
 use evpilot_learn::online::{self, AlignSet, OnlineFiles, Trainable};
+use evpilot_learn::phases::Phases;
 use evpilot_sim::EnvModel;
 use evpilot_sim::render::frames_rendered;
 use serde::{Deserialize, Serialize};
@@ -48,6 +49,9 @@ pub struct OnlineArgs {
 pub struct OnlineTraining {
     /// Online training, s.
     pub train_wall_s: f64,
+    /// Where that time went, per phase (empty in summaries written before phases were timed).
+    #[serde(default)]
+    pub phases: Phases,
     /// Environment steps flown online.
     pub env_steps: u64,
     /// Frames the renderer produced during online training (0 for approximate IL).
@@ -62,10 +66,11 @@ impl OnlineTraining {
     /// A few lines for the terminal.
     pub fn lines(&self) -> String {
         format!(
-            "{}: {} env steps in {:.1} s, {} frames rendered\n{}",
+            "{}: {} env steps in {:.1} s ({}), {} frames rendered\n{}",
             self.eval.policy,
             self.env_steps,
             self.train_wall_s,
+            self.phases.line(),
             self.frames_rendered,
             crate::teacher_cmd::summary_lines(&self.eval)
         )
@@ -207,6 +212,7 @@ pub fn online_stage(
         trainable: variant.trainable,
         training: OnlineTraining {
             train_wall_s: out.wall_s,
+            phases: out.phases,
             env_steps: out.env_steps,
             frames_rendered: frames,
             eval_wall_s,

@@ -289,23 +289,27 @@ fn report(
     );
     let _ = writeln!(
         r,
-        "\n## Policy stage: online training time at the same online budget\n\n| Method | Env steps | Frames rendered | Wall time [s] | × approx IL |\n|---|---|---|---|---|"
+        "\n## Policy stage: online training time at the same online budget\n\n| Method | Env steps | Frames rendered | Wall time [s] | × approx IL | Where the time went |\n|---|---|---|---|---|---|"
     );
     let base = online.train_wall_s.max(1e-9);
     let _ = writeln!(
         r,
-        "| Approx IL | {} | {} | {:.1} | 1.0 |",
-        online.env_steps, online.frames_rendered, online.train_wall_s
+        "| Approx IL | {} | {} | {:.1} | 1.0 | {} |",
+        online.env_steps,
+        online.frames_rendered,
+        online.train_wall_s,
+        online.phases.line()
     );
     for (from, s) in stages.baselines {
         let _ = writeln!(
             r,
-            "| {} | {} | {} | {:.1} | {:.1} |",
+            "| {} | {} | {} | {:.1} | {:.1} | {} |",
             from.stage(),
             s.env_steps,
             s.frames_rendered,
             s.train_wall_s,
-            s.train_wall_s / base
+            s.train_wall_s / base,
+            s.phases.line()
         );
     }
     let e = stages.export;

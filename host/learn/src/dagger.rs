@@ -24,6 +24,7 @@ use crate::adam::Adam;
 use crate::error::LearnError;
 use crate::offline::{LossWeights, OfflineConfig};
 use crate::online::{OnlineConfig, RoundRow};
+use crate::phases::Phases;
 use crate::sequences::{EventSequences, SimLabels};
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
@@ -138,6 +139,8 @@ pub struct DaggerOutcome {
     pub wall_s: f64,
     /// Environment steps flown (each one rendered).
     pub env_steps: u64,
+    /// Wall time per phase: `lead-in`, `rollout`, `render` (events), `update`, `checkpoint`.
+    pub phases: Phases,
 }
 
 /// The trained student's file in a DAgger output directory.
@@ -210,6 +213,7 @@ pub fn train(
     let _ = std::fs::remove_file(&files_log);
     let mut log = crate::curve::open_log(&files_log, crate::online::CSV_HEADER)?;
     let t0 = Instant::now();
+    let (mut phases, mut mark) = (Phases::default(), t0);
     let mut teacher = teacher.clone();
     let (mut ema, mut env_steps) = (None, 0u64);
     let dev = student.nets.vs.device();
@@ -222,6 +226,7 @@ pub fn train(
         let mut lanes = (0..online.n_envs)
             .map(|_| Lane::new(model, &mut teacher, lead_in, &mut rng, &empty))
             .collect::<Result<Vec<_>, _>>()?;
+        mark = phases.lap("lead-in", mark);
         let mut state = student.nets.encoder.initial_state();
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
         let mut substeps: Vec<QuadState<f64>> = Vec::new();
@@ -260,9 +265,13 @@ pub fn train(
                     crashes += usize::from(stats.done.is_some_and(evpilot_sim::DoneReason::is_crash));
                     let ep = std::mem::replace(&mut lane.rows, empty.clone());
                     aggregate(&mut buffer, ep, cfg.buffer_rows);
+                    mark = phases.lap("rollout", mark);
                     *lane = Lane::new(model, &mut teacher, lead_in, &mut rng, &empty)?;
+                    mark = phases.lap("lead-in", mark);
                 } else {
+                    mark = phases.lap("rollout", mark);
                     lane.cam.step(&before, &substeps, &mut lane.counts)?;
+                    mark = phases.lap("render", mark);
                     lane.starts_episode = false;
                 }
             }
@@ -275,6 +284,7 @@ pub fn train(
         let new_ema =
             ema.map_or(action_mse, |e: f64| (1.0 - online.sampling.ema) * e + online.sampling.ema * action_mse);
         ema = Some(new_ema);
+        mark = phases.lap("rollout", mark);
         let mut loss_sum = 0.0;
         let trainable = buffer.episodes.iter().any(|e| e.len() >= window);
         for _ in 0..online.updates_per_round {
@@ -285,6 +295,7 @@ pub fn train(
                 crate::offline::sim_update(&student, &mut adam, &buffer, &update_cfg, &mut rng, online.lr.lr(round))?;
             loss_sum += bc;
         }
+        mark = phases.lap("update", mark);
         let row = RoundRow {
             round,
             share,
@@ -303,6 +314,7 @@ pub fn train(
         }
         crate::curve::log_line(&mut log, &files_log, &row.csv())?;
         on_round(&row);
+        mark = phases.lap("checkpoint", mark);
     }
     let path = student_path(dir);
     student.checkpoint().save(&path)?;
@@ -312,7 +324,8 @@ pub fn train(
         "DAgger with online rendering",
         &[("action MSE / BC loss", &["action_mse", "action_mse_ema", "online_loss"])],
     )?;
-    Ok(DaggerOutcome { student, wall_s: t0.elapsed().as_secs_f64(), env_steps })
+    phases.lap("checkpoint", mark);
+    Ok(DaggerOutcome { student, wall_s: t0.elapsed().as_secs_f64(), env_steps, phases })
 }
 
 #[cfg(test)]

@@ -20,6 +20,7 @@ pub mod mlp;
 pub mod normalize;
 pub mod offline;
 pub mod online;
+pub mod phases;
 pub mod ppo;
 pub mod real;
 pub mod sequences;

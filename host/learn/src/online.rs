@@ -36,6 +36,7 @@ use crate::adam::Adam;
 use crate::checkpoint::Checkpoint;
 use crate::dataset::Dataset;
 use crate::error::LearnError;
+use crate::phases::Phases;
 use crate::sgdr::Schedule;
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
@@ -333,8 +334,40 @@ fn tensor(data: Vec<f32>, dim: usize) -> Tensor {
     Tensor::from_slice(&data).view([n, dim as i64])
 }
 
-fn mse(a: &Tensor, b: &Tensor) -> Tensor {
-    (a - b).square().mean(Kind::Float)
+/// One update's losses on a batch drawn with `rng`: the online loss MSE(A(F̂_S(o), o), a_T) on
+/// `batch_size` buffer rows (F̂_S frozen) and, with `align`, the alignment loss on `align_batch`
+/// offline rows, MSE(A(h_S, o), a_T) + MSE(A(F̂_S(o), o), a_T) + L1(F̂_S(o), h_S). A runs once over
+/// all three sets of rows (online, offline with h_S, offline with F̂_S), and F̂_S once per set of
+/// observations: fewer, larger LibTorch calls than one per term.
+fn losses(
+    student: &Student,
+    buffer: &Buffer,
+    align: Option<&AlignSet>,
+    cfg: &OnlineConfig,
+    rng: &mut ChaCha8Rng,
+) -> (Tensor, Option<Tensor>) {
+    let (nets, obs_dim) = (&student.nets, buffer.obs_dim);
+    let rows: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..buffer.rows())).collect();
+    let o = student.obs_tensor(pick(&buffer.obs, obs_dim, &rows));
+    let a_t = tensor(pick(&buffer.action, 4, &rows), 4);
+    let h_approx = tch::no_grad(|| nets.approx.forward(&o));
+    let Some(set) = align else {
+        return ((nets.decoder.forward(&h_approx, &o) - &a_t).square().mean(Kind::Float), None);
+    };
+    let d = set.h_s.len() / set.rows();
+    let rows: Vec<usize> = (0..cfg.align_batch).map(|_| rng.random_range(0..set.rows())).collect();
+    let o_off = student.obs_tensor(pick(&set.obs, obs_dim, &rows));
+    let a_off = tensor(pick(&set.action, 4, &rows), 4);
+    let h_s = tensor(pick(&set.h_s, d, &rows), d);
+    let h_off = nets.approx.forward(&o_off);
+    let actions =
+        nets.decoder.forward(&Tensor::cat(&[&h_approx, &h_s, &h_off], 0), &Tensor::cat(&[&o, &o_off, &o_off], 0));
+    let sq = (actions - Tensor::cat(&[&a_t, &a_off, &a_off], 0)).square();
+    let (n, m) = (cfg.batch_size as i64, cfg.align_batch as i64);
+    let online = sq.narrow(0, 0, n).mean(Kind::Float);
+    // The two offline terms have `m` rows each: their mean over the `2m` rows, doubled, is their sum.
+    let align = sq.narrow(0, n, 2 * m).mean(Kind::Float) * 2.0 + (&h_off - &h_s).abs().mean(Kind::Float);
+    (online, Some(align))
 }
 
 /// The trained parameters: the selected part of A, and F̂_S when aligning.
@@ -361,6 +394,8 @@ pub struct OnlineOutcome {
     pub wall_s: f64,
     /// Environment steps flown.
     pub env_steps: u64,
+    /// This process's wall time per phase: `lead-in`, `rollout`, `update`, `checkpoint`.
+    pub phases: Phases,
 }
 
 /// Fine-tunes the student of `offline_student` (a `student.safetensors`) online with `teacher`
@@ -399,7 +434,15 @@ pub fn train(
     if student.shapes.obs_dim != obs_dim {
         return Err(LearnError::ObservationSize { policy: student.shapes.obs_dim, env: obs_dim });
     }
-    let mut adam = Adam::new(trained_params(&student, cfg), 1e-8);
+    let trained = trained_params(&student, cfg);
+    // What is not trained gets no gradient: autograd would otherwise compute weight gradients for
+    // A's frozen layers in every update.
+    for (name, t) in student.nets.vs.variables() {
+        if !trained.iter().any(|(n, _)| *n == name) {
+            let _ = t.set_requires_grad(false);
+        }
+    }
+    let mut adam = Adam::new(trained, 1e-8);
     let mut buffer = Buffer { obs_dim, capacity: cfg.buffer_capacity, ..Default::default() };
     let (mut round, mut ema, mut env_steps, wall_offset_s) = (0, None, 0u64, 0.0);
     let wall_offset_s = if resuming {
@@ -418,6 +461,7 @@ pub fn train(
     };
     let mut log = crate::curve::open_log(&files.log, CSV_HEADER)?;
     let t0 = Instant::now();
+    let (mut phases, mut mark) = (Phases::default(), t0);
     let mut teacher = teacher.clone();
     let nets = &student.nets;
     while round < cfg.rounds {
@@ -429,6 +473,7 @@ pub fn train(
         let mut envs = (0..cfg.n_envs)
             .map(|_| crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng))
             .collect::<Result<Vec<_>, _>>()?;
+        mark = phases.lap("lead-in", mark);
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
         for _ in 0..cfg.rollout_steps {
             let obs: Vec<f32> = envs.iter().flat_map(|e| e.observation().iter().copied()).collect();
@@ -448,7 +493,9 @@ pub fn train(
                     finished += 1;
                     successes += usize::from(stats.success(model.cfg.task.success_distance_m));
                     crashes += usize::from(stats.done.is_some_and(evpilot_sim::DoneReason::is_crash));
+                    mark = phases.lap("rollout", mark);
                     *env = crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng)?;
+                    mark = phases.lap("lead-in", mark);
                 }
             }
         }
@@ -456,27 +503,14 @@ pub fn train(
         let action_mse = diff_sum / (cfg.n_envs * cfg.rollout_steps) as f64;
         let new_ema = ema.map_or(action_mse, |e: f64| (1.0 - cfg.sampling.ema) * e + cfg.sampling.ema * action_mse);
         ema = Some(new_ema);
-        // Updates.
+        mark = phases.lap("rollout", mark);
         let (mut online_sum, mut align_sum) = (0.0, 0.0);
         for _ in 0..cfg.updates_per_round {
-            let rows: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..buffer.rows())).collect();
-            let o = student.obs_tensor(pick(&buffer.obs, obs_dim, &rows));
-            let a_t = tensor(pick(&buffer.action, 4, &rows), 4);
-            let h_approx = nets.approx.forward(&o).detach();
-            let online = mse(&nets.decoder.forward(&h_approx, &o), &a_t);
+            let (online, align_loss) = losses(&student, &buffer, align, cfg, &mut rng);
             online_sum += online.double_value(&[]);
             // `online` moves here (a shallow clone would share storage with the in-place `+=`).
             let mut total = online;
-            if let Some(set) = align {
-                let d = set.h_s.len() / set.rows();
-                let rows: Vec<usize> = (0..cfg.align_batch).map(|_| rng.random_range(0..set.rows())).collect();
-                let o = student.obs_tensor(pick(&set.obs, obs_dim, &rows));
-                let a_t = tensor(pick(&set.action, 4, &rows), 4);
-                let h_s = tensor(pick(&set.h_s, d, &rows), d);
-                let h_approx = nets.approx.forward(&o);
-                let loss = mse(&nets.decoder.forward(&h_s, &o), &a_t)
-                    + mse(&nets.decoder.forward(&h_approx, &o), &a_t)
-                    + (&h_approx - &h_s).abs().mean(Kind::Float);
+            if let Some(loss) = align_loss {
                 align_sum += loss.double_value(&[]);
                 total += loss;
             }
@@ -485,6 +519,7 @@ pub fn train(
             adam.clip_grad_norm(cfg.max_grad_norm);
             adam.step(cfg.lr.lr(round));
         }
+        mark = phases.lap("update", mark);
         let n = cfg.updates_per_round as f64;
         let row = RoundRow {
             round,
@@ -521,6 +556,7 @@ pub fn train(
             c.metadata.insert(k.into(), v);
         }
         c.save(&files.last)?;
+        mark = phases.lap("checkpoint", mark);
     }
     student.checkpoint().save(&files.student)?;
     crate::curve::plot_columns(
@@ -529,7 +565,8 @@ pub fn train(
         "online approximate imitation learning",
         &[("action MSE / loss", &["action_mse", "action_mse_ema", "online_loss", "align_loss"])],
     )?;
-    Ok(OnlineOutcome { student, wall_s: wall_offset_s + t0.elapsed().as_secs_f64(), env_steps })
+    phases.lap("checkpoint", mark);
+    Ok(OnlineOutcome { student, wall_s: wall_offset_s + t0.elapsed().as_secs_f64(), env_steps, phases })
 }
 
 #[cfg(test)]
