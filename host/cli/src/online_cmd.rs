@@ -49,7 +49,8 @@ pub struct OnlineArgs {
 pub struct OnlineTraining {
     /// Online training, s.
     pub train_wall_s: f64,
-    /// Where that time went, per phase (empty in summaries written before phases were timed).
+    /// Where this process's share of that time went, per phase (after a resume, only the last
+    /// process's; empty in summaries written before phases were timed).
     #[serde(default)]
     pub phases: Phases,
     /// Environment steps flown online.
@@ -66,11 +67,11 @@ impl OnlineTraining {
     /// A few lines for the terminal.
     pub fn lines(&self) -> String {
         format!(
-            "{}: {} env steps in {:.1} s ({}), {} frames rendered\n{}",
+            "{}: {} env steps in {:.1} s{}, {} frames rendered\n{}",
             self.eval.policy,
             self.env_steps,
             self.train_wall_s,
-            self.phases.line(),
+            if self.phases.0.is_empty() { String::new() } else { format!(" ({})", self.phases.line()) },
             self.frames_rendered,
             crate::teacher_cmd::summary_lines(&self.eval)
         )

@@ -24,7 +24,7 @@ use crate::adam::Adam;
 use crate::error::LearnError;
 use crate::offline::{LossWeights, OfflineConfig};
 use crate::online::{OnlineConfig, RoundRow};
-use crate::phases::Phases;
+use crate::phases::{Laps, Phases};
 use crate::sequences::{EventSequences, SimLabels};
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
@@ -85,15 +85,18 @@ struct Lane {
 }
 
 impl Lane {
-    /// A fresh episode after its teacher-flown lead-in ([`crate::lead_in`]), the camera starting there.
+    /// A fresh episode after its teacher-flown lead-in ([`crate::lead_in`]), the camera starting there
+    /// (its first frame rendered); `laps` times the two as `lead-in` and `render`.
     fn new(
         model: &EnvModel,
         teacher: &mut TeacherPolicy,
         lead_in_max_steps: usize,
         rng: &mut ChaCha8Rng,
         empty: &EventSequences,
+        laps: &mut Laps,
     ) -> Result<Self, LearnError> {
         let env = crate::lead_in::start_episode(model, teacher, lead_in_max_steps, rng)?;
+        laps.lap("lead-in");
         let cam = EventCamera::new(
             &model.cfg.camera,
             model.quad.control_dt_s,
@@ -101,6 +104,7 @@ impl Lane {
             env.quad(),
             rng.random(),
         )?;
+        laps.lap("render");
         Ok(Self { env, cam, counts: vec![0; empty.stack_len()], starts_episode: true, rows: empty.clone() })
     }
 }
@@ -139,7 +143,8 @@ pub struct DaggerOutcome {
     pub wall_s: f64,
     /// Environment steps flown (each one rendered).
     pub env_steps: u64,
-    /// Wall time per phase: `lead-in`, `rollout`, `render` (events), `update`, `checkpoint`.
+    /// Wall time per phase: `lead-in`, `rollout`, `render` (events, each episode's first frame
+    /// included), `update`, `files` (log line, and at the end the student and the curve).
     pub phases: Phases,
 }
 
@@ -213,7 +218,7 @@ pub fn train(
     let _ = std::fs::remove_file(&files_log);
     let mut log = crate::curve::open_log(&files_log, crate::online::CSV_HEADER)?;
     let t0 = Instant::now();
-    let (mut phases, mut mark) = (Phases::default(), t0);
+    let mut laps = Laps::from(t0);
     let mut teacher = teacher.clone();
     let (mut ema, mut env_steps) = (None, 0u64);
     let dev = student.nets.vs.device();
@@ -224,9 +229,8 @@ pub fn train(
         let share = online.sampling.share(ema);
         let lead_in = online.lead_in_max_steps;
         let mut lanes = (0..online.n_envs)
-            .map(|_| Lane::new(model, &mut teacher, lead_in, &mut rng, &empty))
+            .map(|_| Lane::new(model, &mut teacher, lead_in, &mut rng, &empty, &mut laps))
             .collect::<Result<Vec<_>, _>>()?;
-        mark = phases.lap("lead-in", mark);
         let mut state = student.nets.encoder.initial_state();
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
         let mut substeps: Vec<QuadState<f64>> = Vec::new();
@@ -265,13 +269,12 @@ pub fn train(
                     crashes += usize::from(stats.done.is_some_and(evpilot_sim::DoneReason::is_crash));
                     let ep = std::mem::replace(&mut lane.rows, empty.clone());
                     aggregate(&mut buffer, ep, cfg.buffer_rows);
-                    mark = phases.lap("rollout", mark);
-                    *lane = Lane::new(model, &mut teacher, lead_in, &mut rng, &empty)?;
-                    mark = phases.lap("lead-in", mark);
+                    laps.lap("rollout");
+                    *lane = Lane::new(model, &mut teacher, lead_in, &mut rng, &empty, &mut laps)?;
                 } else {
-                    mark = phases.lap("rollout", mark);
+                    laps.lap("rollout");
                     lane.cam.step(&before, &substeps, &mut lane.counts)?;
-                    mark = phases.lap("render", mark);
+                    laps.lap("render");
                     lane.starts_episode = false;
                 }
             }
@@ -284,7 +287,7 @@ pub fn train(
         let new_ema =
             ema.map_or(action_mse, |e: f64| (1.0 - online.sampling.ema) * e + online.sampling.ema * action_mse);
         ema = Some(new_ema);
-        mark = phases.lap("rollout", mark);
+        laps.lap("rollout");
         let mut loss_sum = 0.0;
         let trainable = buffer.episodes.iter().any(|e| e.len() >= window);
         for _ in 0..online.updates_per_round {
@@ -295,7 +298,7 @@ pub fn train(
                 crate::offline::sim_update(&student, &mut adam, &buffer, &update_cfg, &mut rng, online.lr.lr(round))?;
             loss_sum += bc;
         }
-        mark = phases.lap("update", mark);
+        laps.lap("update");
         let row = RoundRow {
             round,
             share,
@@ -314,7 +317,7 @@ pub fn train(
         }
         crate::curve::log_line(&mut log, &files_log, &row.csv())?;
         on_round(&row);
-        mark = phases.lap("checkpoint", mark);
+        laps.lap("files");
     }
     let path = student_path(dir);
     student.checkpoint().save(&path)?;
@@ -324,8 +327,8 @@ pub fn train(
         "DAgger with online rendering",
         &[("action MSE / BC loss", &["action_mse", "action_mse_ema", "online_loss"])],
     )?;
-    phases.lap("checkpoint", mark);
-    Ok(DaggerOutcome { student, wall_s: t0.elapsed().as_secs_f64(), env_steps, phases })
+    laps.lap("files");
+    Ok(DaggerOutcome { student, wall_s: t0.elapsed().as_secs_f64(), env_steps, phases: laps.phases() })
 }
 
 #[cfg(test)]

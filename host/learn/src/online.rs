@@ -36,7 +36,7 @@ use crate::adam::Adam;
 use crate::checkpoint::Checkpoint;
 use crate::dataset::Dataset;
 use crate::error::LearnError;
-use crate::phases::Phases;
+use crate::phases::{Laps, Phases};
 use crate::sgdr::Schedule;
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
@@ -388,13 +388,14 @@ fn trained_params(student: &Student, cfg: &OnlineConfig) -> Vec<(String, Tensor)
 /// What [`train`] produced.
 #[derive(Debug)]
 pub struct OnlineOutcome {
-    /// The fine-tuned student.
+    /// The fine-tuned student (its untrained variables have `requires_grad` off).
     pub student: Student,
     /// Wall time of the online stage (over resumes), s.
     pub wall_s: f64,
     /// Environment steps flown.
     pub env_steps: u64,
-    /// This process's wall time per phase: `lead-in`, `rollout`, `update`, `checkpoint`.
+    /// This process's wall time per phase: `lead-in`, `rollout`, `update`, `files` (log line,
+    /// checkpoint, and at the end the student and the curve).
     pub phases: Phases,
 }
 
@@ -461,7 +462,7 @@ pub fn train(
     };
     let mut log = crate::curve::open_log(&files.log, CSV_HEADER)?;
     let t0 = Instant::now();
-    let (mut phases, mut mark) = (Phases::default(), t0);
+    let mut laps = Laps::from(t0);
     let mut teacher = teacher.clone();
     let nets = &student.nets;
     while round < cfg.rounds {
@@ -473,7 +474,7 @@ pub fn train(
         let mut envs = (0..cfg.n_envs)
             .map(|_| crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng))
             .collect::<Result<Vec<_>, _>>()?;
-        mark = phases.lap("lead-in", mark);
+        laps.lap("lead-in");
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
         for _ in 0..cfg.rollout_steps {
             let obs: Vec<f32> = envs.iter().flat_map(|e| e.observation().iter().copied()).collect();
@@ -493,9 +494,9 @@ pub fn train(
                     finished += 1;
                     successes += usize::from(stats.success(model.cfg.task.success_distance_m));
                     crashes += usize::from(stats.done.is_some_and(evpilot_sim::DoneReason::is_crash));
-                    mark = phases.lap("rollout", mark);
+                    laps.lap("rollout");
                     *env = crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng)?;
-                    mark = phases.lap("lead-in", mark);
+                    laps.lap("lead-in");
                 }
             }
         }
@@ -503,7 +504,7 @@ pub fn train(
         let action_mse = diff_sum / (cfg.n_envs * cfg.rollout_steps) as f64;
         let new_ema = ema.map_or(action_mse, |e: f64| (1.0 - cfg.sampling.ema) * e + cfg.sampling.ema * action_mse);
         ema = Some(new_ema);
-        mark = phases.lap("rollout", mark);
+        laps.lap("rollout");
         let (mut online_sum, mut align_sum) = (0.0, 0.0);
         for _ in 0..cfg.updates_per_round {
             let (online, align_loss) = losses(&student, &buffer, align, cfg, &mut rng);
@@ -519,7 +520,7 @@ pub fn train(
             adam.clip_grad_norm(cfg.max_grad_norm);
             adam.step(cfg.lr.lr(round));
         }
-        mark = phases.lap("update", mark);
+        laps.lap("update");
         let n = cfg.updates_per_round as f64;
         let row = RoundRow {
             round,
@@ -556,7 +557,7 @@ pub fn train(
             c.metadata.insert(k.into(), v);
         }
         c.save(&files.last)?;
-        mark = phases.lap("checkpoint", mark);
+        laps.lap("files");
     }
     student.checkpoint().save(&files.student)?;
     crate::curve::plot_columns(
@@ -565,8 +566,8 @@ pub fn train(
         "online approximate imitation learning",
         &[("action MSE / loss", &["action_mse", "action_mse_ema", "online_loss", "align_loss"])],
     )?;
-    phases.lap("checkpoint", mark);
-    Ok(OnlineOutcome { student, wall_s: wall_offset_s + t0.elapsed().as_secs_f64(), env_steps, phases })
+    laps.lap("files");
+    Ok(OnlineOutcome { student, wall_s: wall_offset_s + t0.elapsed().as_secs_f64(), env_steps, phases: laps.phases() })
 }
 
 #[cfg(test)]
@@ -723,6 +724,45 @@ mod tests {
         let a = rows[0];
         assert!((a.online_loss - a.action_mse).abs() < 0.25 * a.action_mse, "{a:?}");
         assert!(rows[0].align_loss > 0.0);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn one_decoder_pass_gives_each_loss_term_as_computed_alone() {
+        // Reference: every term on its own rows, A run once per term, as the update first did.
+        let dir = tmp("losses");
+        let (model, _, offline, set) = setup(&dir);
+        let student = Student::from_checkpoint(&Checkpoint::load(&offline).unwrap(), &offline, Device::Cpu).unwrap();
+        let obs_dim = model.obs_dim();
+        let mut buffer = Buffer { obs_dim, capacity: 1000, ..Default::default() };
+        for (row, a) in set.obs.chunks_exact(obs_dim).zip(set.action.chunks_exact(4)).skip(7) {
+            buffer.push(row, &[a[3], a[2], a[1], a[0]]);
+        }
+        let cfg = OnlineConfig { batch_size: 24, align_batch: 10, ..tiny(1, Trainable::VectorFusion, true) };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (online, align) = losses(&student, &buffer, Some(&set), &cfg, &mut rng.clone());
+        let (alone, none) = losses(&student, &buffer, None, &cfg, &mut rng.clone());
+        assert!(none.is_none());
+
+        let nets = &student.nets;
+        let mse = |a: Tensor, b: &Tensor| (a - b).square().mean(Kind::Float).double_value(&[]);
+        let rows: Vec<usize> = (0..24).map(|_| rng.random_range(0..buffer.rows())).collect();
+        let o = student.obs_tensor(pick(&buffer.obs, obs_dim, &rows));
+        let want_online =
+            mse(nets.decoder.forward(&nets.approx.forward(&o), &o), &tensor(pick(&buffer.action, 4, &rows), 4));
+        let d = set.h_s.len() / set.rows();
+        let rows: Vec<usize> = (0..10).map(|_| rng.random_range(0..set.rows())).collect();
+        let o = student.obs_tensor(pick(&set.obs, obs_dim, &rows));
+        let (a_t, h_s) = (tensor(pick(&set.action, 4, &rows), 4), tensor(pick(&set.h_s, d, &rows), d));
+        let h = nets.approx.forward(&o);
+        let want_align = mse(nets.decoder.forward(&h_s, &o), &a_t)
+            + mse(nets.decoder.forward(&h, &o), &a_t)
+            + (&h - &h_s).abs().mean(Kind::Float).double_value(&[]);
+
+        let close = |got: f64, want: f64| (got - want).abs() <= 1e-5 * want.abs() && want > 0.0;
+        let got = [online.double_value(&[]), alone.double_value(&[]), align.unwrap().double_value(&[])];
+        assert!(close(got[0], want_online) && close(got[1], want_online), "{got:?} vs {want_online}");
+        assert!(close(got[2], want_align), "{got:?} vs {want_align}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 
