@@ -4,6 +4,10 @@
 //! C. Events closer than the refractory period to the pixel's last event are dropped, but the
 //! reference still moves (as in ESIM). Positive and negative thresholds may differ.
 //!
+//! Timestamps are whole µs: stamp `n` stands for the interval `(n, n + 1]`, the frames' own convention
+//! (the crossings in `(t_prev, t]` belong to the frame at `t`), so a level reached exactly at a frame
+//! time stays in that frame's window and bin, as the band generator counts it.
+//!
 //! It outputs sparse `(x, y, t, p)` events, which `evpilot-core`'s accumulator turns into stacks: the
 //! slow, memory-hungry path the band generator is checked against.
 
@@ -91,7 +95,7 @@ impl EsimReference {
                             out.push(Event {
                                 x: (p % self.width) as u16,
                                 y: (p / self.width) as u16,
-                                t_us: t_event.floor() as u64,
+                                t_us: (t_event.ceil() - 1.0).max(t_prev.floor()) as u64,
                                 positive,
                             });
                             self.last_event_us[p] = t_event;

@@ -195,19 +195,41 @@ fn bad_inputs_are_errors() {
 
 #[test]
 fn refractory_period_drops_events_but_moves_the_reference() {
-    // One pixel ramps from 0 to 1.25 within one frame interval of 1000 µs: 12 crossings of C = 0.1,
-    // at 80 µs, 160 µs, … (k · 0.1 / 1.25 · 1000).
+    // One pixel ramps from 0 to 1.25 within one frame interval of 1001 µs: 12 crossings of C = 0.1,
+    // at 80.08 µs, 160.16 µs, … (k · 0.1 / 1.25 · 1001), none on a whole microsecond.
     let c = vec![0.1];
     let mut esim = EsimReference::new(1, &c, &c, 250.0, &[0.0], 0.0).unwrap();
     let mut events = Vec::new();
-    esim.frames(&[1.25, 1.25], &[1000.0, 2000.0], &mut events).unwrap();
+    esim.frames(&[1.25, 1.25], &[1001.0, 2001.0], &mut events).unwrap();
     let times: Vec<u64> = events.iter().map(|e| e.t_us).collect();
-    // Kept: 80; then the first ≥ 330 is 400; then ≥ 650: 720; then ≥ 970: none within the ramp (960 is
-    // too early). The reference still moved through every level, so the next rise starts from 1.2.
+    // Kept: 80.08; then the first ≥ 330.08 is 400.4; then ≥ 650.4: 720.72; then ≥ 970.72: none within
+    // the ramp (960.96 is too early). The reference still moved through every level, so the next rise
+    // starts from 1.2.
     assert_eq!(times, [80, 400, 720], "a 250 µs refractory period keeps every fourth crossing");
-    esim.frames(&[1.31], &[3000.0], &mut events).unwrap();
+    esim.frames(&[1.31], &[3001.0], &mut events).unwrap();
     assert_eq!(events.len(), 4, "1.31 crosses 1.3 only: the reference had reached 1.2");
     assert!(events.iter().all(|e| e.positive));
+}
+
+#[test]
+fn a_level_reached_exactly_at_a_frame_time_stays_in_that_frames_window() {
+    // C = 0.5 and a frame at exactly 0.5: the crossing's interpolated time is the frame time, 1000 µs,
+    // the end of the window [0, 1000) that the band generator counts it in.
+    let spec = EventStackSpec { sensor_width: 1, sensor_height: 1, downsample: 1, bins: 2, window_us: 1000 };
+    let c = vec![0.5];
+    let mut esim = EsimReference::new(1, &c, &c, 0.0, &[0.0], 0.0).unwrap();
+    let mut events = Vec::new();
+    esim.frames(&[0.25, 0.5], &[500.0, 1000.0], &mut events).unwrap();
+    assert_eq!(events.iter().map(|e| e.t_us).collect::<Vec<_>>(), [999]);
+    let mut reference = vec![0u16; spec.len()];
+    let mut stack = EventStack::new(spec, 0, &mut reference).unwrap();
+    stack.extend(&events);
+    assert_eq!(stack.stats().outside_window, 0);
+    let mut band = BandGenerator::new(spec, Thresholds::PerPixel(c).into(), &[0.0]).unwrap();
+    let mut counts = vec![0u16; spec.len()];
+    band.window(&[0.25, 0.5], &mut counts).unwrap();
+    assert_eq!(counts[spec.channel(true, 1)], 1, "the second frame's bin");
+    assert_eq!(counts, reference);
 }
 
 #[test]
@@ -287,7 +309,7 @@ fn converting_a_video_matches_the_reference_and_rejects_bad_input() {
 /// 1.2 % of the events at worst over 20 seeds with a tie-prone threshold; the test bounds it at 2 %
 /// (REFERENCE.md: "differs only at exact lattice ties").
 #[test]
-fn eight_bit_videos_differ_only_by_level_ties() {
+fn eight_bit_videos_with_level_ties_give_equal_stacks() {
     let (w, h, k) = (16usize, 12usize, 20usize);
     let spec = EventStackSpec {
         sensor_width: w as u16,
@@ -296,7 +318,8 @@ fn eight_bit_videos_differ_only_by_level_ties() {
         bins: 4,
         window_us: WINDOW_US,
     };
-    let mut worst: f64 = 0.0;
+    let dt = WINDOW_US as usize / k;
+    let (mut ties, mut total) = (0, 0);
     for seed in 0..20u64 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut q: Vec<i32> = (0..w * h).map(|_| rng.random_range(40..200)).collect();
@@ -311,27 +334,19 @@ fn eight_bit_videos_differ_only_by_level_ties() {
         }
         // A contrast that is exactly a log-ratio of 8-bit values makes ties frequent.
         let c = vec![(1e-3f32 + 120.0 / 255.0).ln() - (1e-3f32 + 100.0 / 255.0).ln(); w * h];
-        // All events of the video, binned by timestamp (a tie at a frame time may fall in the next window).
-        let mut esim = EsimReference::new(w, &c, &c, 0.0, &first, 0.0).unwrap();
-        let dt = f64::from(WINDOW_US) / k as f64;
-        let times: Vec<f64> = (1..=2 * k).map(|i| i as f64 * dt).collect();
+        let sensor = Thresholds::PerPixel(c).into();
+        let reference = reference_stacks(spec, &sensor, &first, &frames, k);
+        // A level reached at a frame time is stamped in the frame's last microsecond, where a crossing
+        // between frames lands with probability 1 / 3000.
+        let mut esim = sensor.reference(w, &first, 0.0).unwrap();
+        let times: Vec<f64> = (1..=2 * k).map(|i| (i * dt) as f64).collect();
         let mut events = Vec::new();
         esim.frames(&frames, &times, &mut events).unwrap();
-        let reference: Vec<Vec<u16>> = (0..2)
-            .map(|win| {
-                let mut counts = vec![0u16; spec.len()];
-                EventStack::new(spec, win * u64::from(WINDOW_US), &mut counts).unwrap().extend(&events);
-                counts
-            })
-            .collect();
-        let band = band_stacks(spec, &Thresholds::PerPixel(c.clone()).into(), &first, &frames, k);
-        let total: u64 = reference.iter().flatten().map(|&v| u64::from(v)).sum();
-        let diff: u64 =
-            reference.iter().flatten().zip(band.iter().flatten()).map(|(&a, &b)| u64::from(a.abs_diff(b))).sum();
-        worst = worst.max(diff as f64 / total as f64);
+        ties += events.iter().filter(|e| (e.t_us as usize + 1).is_multiple_of(dt)).count();
+        total += events.len();
+        assert_eq!(band_stacks(spec, &sensor, &first, &frames, k), reference, "seed {seed}");
     }
-    assert!(worst > 0.0, "the 8-bit video should produce level ties");
-    assert!(worst <= 0.02, "worst relative difference {worst}");
+    assert!(ties > 10 * total / dt, "the 8-bit video should produce level ties: {ties} of {total} events");
 }
 
 #[test]
