@@ -78,9 +78,6 @@ pub struct SilArgs {
     /// with USE_GPS) or `ned` (metres from the start).
     #[arg(long, default_value = "geodetic", value_parser = ["geodetic", "ned"])]
     pub sitl_position: String,
-    /// The forests: `test`, the paper's 20 test forests (10 per density, fixed seeds).
-    #[arg(long, default_value = "test", value_parser = ["test"], conflicts_with = "seeds")]
-    pub forests: String,
     /// Forest seeds to fly instead of the paper's 20 test forests (comma-separated), e.g. to compare
     /// the blob with the float student on more forests than the test set has.
     #[arg(long, value_delimiter = ',')]
