@@ -222,7 +222,6 @@ pub fn train(
     let mut teacher = teacher.clone();
     let (mut ema, mut env_steps) = (None, 0u64);
     let dev = student.nets.vs.device();
-    let window = cfg.burn_in_steps + cfg.bptt_steps;
     for round in 0..online.rounds {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(round as u64);
@@ -289,7 +288,8 @@ pub fn train(
         ema = Some(new_ema);
         laps.lap("rollout");
         let mut loss_sum = 0.0;
-        let trainable = buffer.episodes.iter().any(|e| e.len() >= window);
+        // A window's labelled rows lie in one episode (its burn-in may begin before it).
+        let trainable = buffer.episodes.iter().any(|e| e.len() >= cfg.bptt_steps);
         for _ in 0..online.updates_per_round {
             if !trainable {
                 break;

@@ -5,8 +5,10 @@
 //! action through A to the detached event-student action). `use_real = false` (`--no-real`) drops
 //! the real batch: the paper's "BC w/o M3ED" ablation.
 //!
-//! Windows are `burn_in_steps + bptt_steps` consecutive rows of one episode: the burn-in steps run
-//! without gradient to warm the ConvGRU state, the loss and truncated BPTT cover the rest. Each
+//! Windows are `burn_in_steps + bptt_steps` consecutive ticks: the burn-in steps run without gradient
+//! to warm the ConvGRU state, the loss and truncated BPTT cover the last `bptt_steps`, which lie in
+//! one episode (any of its rows, the first ones included). Burn-in ticks before the episode's first
+//! row are padding, and the state is zeroed at that row, as a flight starts. Each
 //! iteration draws from a generator seeded by `(seed, iteration)`, so a resumed run continues
 //! exactly. The last `holdout_fraction` of the shards (whole shards, never trained on) give the
 //! held-out metrics of the paper's Table 4: action MSE event–teacher and approximate–teacher, and
@@ -133,10 +135,6 @@ impl OfflineConfig {
             return bad("offline.weights", format!("{w:?}"), "finite and ≥ 0");
         }
         Ok(())
-    }
-
-    fn window(&self) -> usize {
-        self.burn_in_steps + self.bptt_steps
     }
 }
 
@@ -313,18 +311,31 @@ struct TrainData {
     real: Option<EventSequences>,
 }
 
-/// Rows `starts + t` of each window.
-fn rows_at(starts: &[usize], t: usize) -> Vec<Option<usize>> {
-    starts.iter().map(|&s| Some(s + t)).collect()
+/// Zeroes the state of the lanes whose row at this tick starts an episode or is padding.
+fn reset_at_starts(
+    seqs: &EventSequences,
+    state: &mut crate::student::EncoderState,
+    rows: &[Option<usize>],
+    dev: Device,
+) {
+    if rows.iter().any(|r| r.is_none_or(|r| seqs.starts_episode(r))) {
+        state.reset_lanes(&keep_mask(seqs, rows, dev));
+    }
 }
 
-/// Warms a fresh encoder state over the first `burn_in` rows of the windows, without gradient.
-fn burn_in(student: &Student, seqs: &EventSequences, starts: &[usize], burn_in: usize) -> crate::student::EncoderState {
+/// Warms a fresh encoder state over the burn-in ticks of the windows `ticks`, without gradient.
+fn burn_in(
+    student: &Student,
+    seqs: &EventSequences,
+    ticks: &[Vec<Option<usize>>],
+    burn_in: usize,
+) -> crate::student::EncoderState {
     let dev = student.nets.vs.device();
     let mut state = student.nets.encoder.initial_state();
     tch::no_grad(|| {
-        for t in 0..burn_in {
-            let x = seqs.event_batch(&rows_at(starts, t), student.cfg.event_clip, dev);
+        for rows in &ticks[..burn_in] {
+            reset_at_starts(seqs, &mut state, rows, dev);
+            let x = seqs.event_batch(rows, student.cfg.event_clip, dev);
             let _ = student.nets.encoder.forward_t(&x, &mut state, true);
         }
     });
@@ -340,15 +351,15 @@ fn real_update(
     rng: &mut ChaCha8Rng,
     lr: f64,
 ) -> Result<f64, LearnError> {
-    let starts = real.window_starts(cfg.window(), cfg.batch_sequences, rng)?;
+    let ticks = real.windows(cfg.burn_in_steps, cfg.bptt_steps, cfg.batch_sequences, rng)?;
     let dev = student.nets.vs.device();
-    let mut state = burn_in(student, real, &starts, cfg.burn_in_steps);
+    let mut state = burn_in(student, real, &ticks, cfg.burn_in_steps);
     let mut loss = Tensor::zeros([], (Kind::Float, dev));
-    for t in cfg.burn_in_steps..cfg.window() {
-        let rows = rows_at(&starts, t);
-        let x = real.event_batch(&rows, student.cfg.event_clip, dev);
+    for rows in &ticks[cfg.burn_in_steps..] {
+        reset_at_starts(real, &mut state, rows, dev);
+        let x = real.event_batch(rows, student.cfg.event_clip, dev);
         let h = student.nets.encoder.forward_t(&x, &mut state, true);
-        let target = gather(&real.band_map, real.band_len, &rows, dev) / student.scales.band_m;
+        let target = gather(&real.band_map, real.band_len, rows, dev) / student.scales.band_m;
         loss += mse(&student.nets.aux_band.forward(&h), &target);
     }
     let loss = loss / cfg.bptt_steps as f64;
@@ -374,24 +385,24 @@ pub(crate) fn sim_update(
         path: "<training set>".into(),
         why: "simulated rows without teacher labels".into(),
     })?;
-    let starts = sim.window_starts(cfg.window(), cfg.batch_sequences, rng)?;
+    let ticks = sim.windows(cfg.burn_in_steps, cfg.bptt_steps, cfg.batch_sequences, rng)?;
     let dev = student.nets.vs.device();
     let nets = &student.nets;
     let w = &cfg.weights;
     let (with_aux, with_approx) = (w.aux_sim > 0.0, w.feature > 0.0 || w.approx_action > 0.0);
-    let mut state = burn_in(student, sim, &starts, cfg.burn_in_steps);
+    let mut state = burn_in(student, sim, &ticks, cfg.burn_in_steps);
     let zero = || Tensor::zeros([], (Kind::Float, dev));
     let (mut bc, mut aux, mut feat, mut act) = (zero(), zero(), zero(), zero());
-    for t in cfg.burn_in_steps..cfg.window() {
-        let rows = rows_at(&starts, t);
-        let x = sim.event_batch(&rows, student.cfg.event_clip, dev);
-        let obs = student.obs_tensor(gather_rows(&labels.obs, labels.obs_dim, &rows));
-        let teacher = gather(&labels.action, 4, &rows, dev);
+    for rows in &ticks[cfg.burn_in_steps..] {
+        reset_at_starts(sim, &mut state, rows, dev);
+        let x = sim.event_batch(rows, student.cfg.event_clip, dev);
+        let obs = student.obs_tensor(gather_rows(&labels.obs, labels.obs_dim, rows));
+        let teacher = gather(&labels.action, 4, rows, dev);
         let h = nets.encoder.forward_t(&x, &mut state, true);
         let a = nets.decoder.forward(&h, &obs);
         bc += mse(&a, &teacher);
         if with_aux {
-            let dmap = gather(&labels.distance_map, labels.distance_bins, &rows, dev) / student.scales.distance_m;
+            let dmap = gather(&labels.distance_map, labels.distance_bins, rows, dev) / student.scales.distance_m;
             aux += mse(&nets.aux_sim.forward(&h), &dmap);
         }
         if with_approx {

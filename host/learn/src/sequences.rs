@@ -93,30 +93,45 @@ impl EventSequences {
         self.hwc.iter().product()
     }
 
-    /// Start rows of `n` random windows of `len` rows, each inside one episode (uniform over the
-    /// valid starts of all episodes).
-    pub fn window_starts(&self, len: usize, n: usize, rng: &mut impl Rng) -> Result<Vec<usize>, LearnError> {
+    /// `n` random training windows of `burn_in + labelled` ticks, as `ticks[t][window]`. The last
+    /// `labelled` rows of a window lie inside one episode, uniform over the episodes' rows that can
+    /// begin them, so every row of an episode of at least `labelled` rows can be a label, its first
+    /// rows included. Burn-in ticks before the episode's first row are `None` (padding); with the
+    /// state reset at that row ([`keep_mask`]), a window labelling an episode's first rows starts
+    /// from the fresh state that every flight starts from.
+    pub fn windows(
+        &self,
+        burn_in: usize,
+        labelled: usize,
+        n: usize,
+        rng: &mut impl Rng,
+    ) -> Result<Vec<Vec<Option<usize>>>, LearnError> {
+        let labelled = labelled.max(1);
         let valid: Vec<(usize, usize)> =
-            self.episodes.iter().filter(|e| e.len() >= len).map(|e| (e.start, e.len() - len + 1)).collect();
+            self.episodes.iter().filter(|e| e.len() >= labelled).map(|e| (e.start, e.len() - labelled + 1)).collect();
         let total: usize = valid.iter().map(|v| v.1).sum();
         if total == 0 {
             let longest = self.episodes.iter().map(ExactSizeIterator::len).max().unwrap_or(0);
             return Err(LearnError::Data {
                 path: "<training set>".into(),
-                why: format!("no episode has {len} rows for a training window (longest: {longest})"),
+                why: format!("no episode has {labelled} rows for a training window (longest: {longest})"),
             });
         }
-        Ok((0..n)
+        // (episode start, first labelled row) of each window.
+        let firsts: Vec<(usize, usize)> = (0..n)
             .map(|_| {
                 let mut k = rng.random_range(0..total);
                 for &(start, count) in &valid {
                     if k < count {
-                        return start + k;
+                        return (start, start + k);
                     }
                     k -= count;
                 }
                 unreachable!("k < total")
             })
+            .collect();
+        Ok((0..burn_in + labelled)
+            .map(|t| firsts.iter().map(|&(ep, first)| (first + t).checked_sub(burn_in).filter(|&r| r >= ep)).collect())
             .collect())
     }
 
@@ -199,16 +214,34 @@ mod tests {
     }
 
     #[test]
-    fn windows_stay_inside_episodes_and_cover_every_start() {
+    fn windows_label_every_row_and_pad_before_the_episode() {
         let s = seqs(&[3, 10, 5]);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let starts = s.window_starts(5, 4000, &mut rng).unwrap();
-        // Valid starts: 3..=8 in the second episode, 13 in the third.
-        let mut seen: Vec<usize> = starts.clone();
-        seen.sort_unstable();
-        seen.dedup();
-        assert_eq!(seen, [3, 4, 5, 6, 7, 8, 13]);
-        assert!(s.window_starts(11, 1, &mut rng).unwrap_err().to_string().contains("longest: 10"));
+        let (burn_in, labelled) = (2, 4);
+        let ticks = s.windows(burn_in, labelled, 4000, &mut rng).unwrap();
+        assert_eq!(ticks.len(), burn_in + labelled);
+        // Labelled rows start anywhere an episode of ≥ 4 rows has 4 rows left: 3..=9 in the second
+        // episode (rows 3..13), 13..=14 in the third (rows 13..18); the first episode is too short.
+        let mut firsts: Vec<usize> = ticks[burn_in].iter().map(|r| r.unwrap()).collect();
+        firsts.sort_unstable();
+        firsts.dedup();
+        assert_eq!(firsts, [3, 4, 5, 6, 7, 8, 9, 13, 14]);
+        for w in 0..4000 {
+            let rows: Vec<Option<usize>> = ticks.iter().map(|t| t[w]).collect();
+            let first = rows[burn_in].unwrap();
+            let episode = s.episodes.iter().find(|e| e.contains(&first)).unwrap();
+            for (t, row) in rows.iter().enumerate() {
+                // Consecutive rows of the episode, padding before its first row, never another episode's.
+                let want = (first + t).checked_sub(burn_in).filter(|r| episode.contains(r));
+                assert_eq!(*row, want, "window {w} tick {t}");
+            }
+            // A window labelling the episode's first row pads its whole burn-in; the state resets there.
+            if first == episode.start {
+                assert!(rows[..burn_in].iter().all(Option::is_none));
+                assert_eq!(Vec::<f32>::try_from(&keep_mask(&s, &rows[burn_in..=burn_in], Device::Cpu)).unwrap(), [0.0]);
+            }
+        }
+        assert!(s.windows(0, 11, 1, &mut rng).unwrap_err().to_string().contains("longest: 10"));
     }
 
     #[test]

@@ -1,0 +1,150 @@
+#!/usr/bin/env python3
+"""How well can the teacher's actions be predicted without perception? A diagnostic for a run's dataset.
+
+Fits small MLPs (PyTorch from the `torch` wheel that `.ci/setup` installs) to the dataset's teacher
+actions from parts of the teacher observation, on the shards the offline stage trains on, and reports
+the action MSE on its held-out shards (the last `--holdout-fraction`, as `evpilot offline` splits
+them). The blind fits see no distance map and no events: what an event student must beat for its
+perception to count. With `--student`, it also evaluates students' shared decoder A on the held-out
+rows, fed by the approximate student F̂_S(o) and by zero features (A's blind part).
+
+    python3 tools/action_floor.py runs/quick --student runs/quick/offline/student.safetensors
+
+Every draw is seeded (`--seed`): the same command prints the same numbers on the same CPU.
+"""
+
+import argparse
+import json
+import math
+import struct
+from pathlib import Path
+
+import numpy as np
+import torch
+
+# Teacher observation layout (`evpilot_sim::observation`).
+CMD, HEIGHT, PREV_ACTION, DISTANCE_MAP = slice(0, 3), 3, slice(19, 23), 23
+STATE = slice(3, 19)  # height, rotation matrix, world velocity, body rates: the decoder's `full` state
+OBS_CLIP = 10.0  # the student's observation clip (`student_model.rs`)
+
+
+def load_rows(run: Path, holdout_fraction: float):
+    """(train obs, train actions, held-out obs, held-out actions) in the manifest's shard order."""
+    manifest = json.loads((run / "dataset" / "manifest.json").read_text())
+    files = [s["file"] for s in manifest["shards"]]
+    # As `offline::split`: rounded half away from zero, at least one shard on each side.
+    n_hold = min(max(1, math.floor(len(files) * holdout_fraction + 0.5)), max(1, len(files) - 1))
+
+    def rows(names):
+        parts = [np.load(run / "dataset" / f) for f in names]
+        return np.concatenate([p["obs"] for p in parts]), np.concatenate([p["action"] for p in parts])
+
+    return (*rows(files[:-n_hold]), *rows(files[-n_hold:]))
+
+
+class Decoder(torch.nn.Module):
+    """A's shape without features: command, previous action and state branches, fusion, two heads."""
+
+    def __init__(self, vector=32, fusion=128, head=64):
+        super().__init__()
+        lin = torch.nn.Linear
+        self.cmd, self.prev, self.state = lin(3, vector), lin(4, vector), lin(16, vector)
+        self.fusion, self.head1, self.head2 = lin(3 * vector, fusion), lin(fusion, head), lin(head, 4)
+
+    def forward(self, o):
+        r = torch.relu
+        z = torch.cat([r(self.cmd(o[:, CMD])), r(self.prev(o[:, PREV_ACTION])), r(self.state(o[:, STATE]))], 1)
+        return torch.tanh(self.head2(r(self.head1(r(self.fusion(z))))))
+
+
+def mlp(n_in):
+    """Two hidden layers of 256, tanh output (actions are in [-1, 1])."""
+    lin = torch.nn.Linear
+    return torch.nn.Sequential(lin(n_in, 256), torch.nn.ReLU(), lin(256, 256), torch.nn.ReLU(), lin(256, 4), torch.nn.Tanh())
+
+
+def fit(make, x, y, xt, yt, steps, batch, seed):
+    """Builds `make()` (seeded) and trains it with Adam 1e-3, decaying as a cosine over `steps` batches
+    of `batch` random rows; returns the held-out MSE per action dimension."""
+    torch.manual_seed(seed)
+    net = make()
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(0, len(x), (batch,), generator=g)
+        loss = ((net(x[idx]) - y[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        return ((net(xt) - yt) ** 2).mean(0).numpy()
+
+
+def safetensors(path: Path):
+    """The tensors of a safetensors file as numpy arrays (no `safetensors` package needed)."""
+    b = path.read_bytes()
+    n = struct.unpack("<Q", b[:8])[0]
+    header = json.loads(b[8 : 8 + n])
+    kinds = {"F32": np.float32, "F64": np.float64, "I64": np.int64}
+    out = {}
+    for k, v in header.items():
+        if k != "__metadata__":
+            s, e = v["data_offsets"]
+            out[k] = np.frombuffer(b[8 + n + s : 8 + n + e], dtype=kinds[v["dtype"]]).reshape(v["shape"])
+    return out
+
+
+def student_mse(path: Path, obs, act):
+    """(A(F̂_S(o), o), A(0, o)) action MSE of the student checkpoint at `path` (full state inputs)."""
+    d = safetensors(path)
+    if "decoder.state.weight" not in d or d["decoder.state.weight"].shape[1] != 16:
+        raise SystemExit(f"{path}: only students with the full state inputs are supported")
+    relu = lambda x: np.maximum(x, 0.0)
+    lin = lambda name, x: x @ d[name + ".weight"].T.astype(np.float64) + d[name + ".bias"]
+    o = np.clip((obs - d["obs_norm.mean"]) / np.sqrt(d["obs_norm.var"] + 1e-8), -OBS_CLIP, OBS_CLIP)
+    h = lin("approx.l2", relu(lin("approx.l1", relu(lin("approx.l0", o)))))
+
+    def decoder(h):
+        vec = [relu(lin("decoder.command", o[:, CMD])), relu(lin("decoder.prev_action", o[:, PREV_ACTION]))]
+        z = np.concatenate([h, *vec, relu(lin("decoder.state", o[:, STATE]))], 1)
+        return np.tanh(lin("decoder.head2", relu(lin("decoder.head1", relu(lin("decoder.fusion", z))))))
+
+    return ((decoder(h) - act) ** 2).mean(), ((decoder(np.zeros_like(h)) - act) ** 2).mean()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", type=Path, help="run directory with a dataset/ (e.g. runs/quick)")
+    ap.add_argument("--student", type=Path, action="append", default=[], help="student.safetensors to evaluate")
+    ap.add_argument("--holdout-fraction", type=float, default=0.1, help="[offline] holdout_fraction")
+    ap.add_argument("--steps", type=int, default=2000, help="batches per fit (the quick offline stage: 2000)")
+    ap.add_argument("--batch", type=int, default=128, help="rows per batch (the quick offline stage: 16 × 8)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    obs, act, obs_t, act_t = load_rows(args.run, args.holdout_fraction)
+    print(f"{len(obs)} training rows, {len(obs_t)} held-out rows; held-out action variance {act_t.var(0).mean():.4f}")
+    mean, std = obs.mean(0), obs.std(0) + 1e-6
+    x, xt = (torch.tensor((o - mean) / std, dtype=torch.float32) for o in (obs, obs_t))
+    y, yt = torch.tensor(act), torch.tensor(act_t)
+    fits = [
+        ("MLP, full observation (the teacher's input)", lambda: mlp(DISTANCE_MAP + 10), slice(None)),
+        ("MLP, no distance map (blind)", lambda: mlp(DISTANCE_MAP), slice(0, DISTANCE_MAP)),
+        ("MLP, blind and no previous action", lambda: mlp(19), slice(0, 19)),
+        ("A's shape, blind", Decoder, slice(None)),
+    ]
+    print(f"| Fit ({args.steps} × {args.batch} rows) | Held-out action MSE | thrust, roll, pitch, yaw |")
+    print("|---|---|---|")
+    for name, make, cols in fits:
+        e = fit(make, x[:, cols], y, xt[:, cols], yt, args.steps, args.batch, args.seed)
+        print(f"| {name} | {e.mean():.4f} | {', '.join(f'{v:.4f}' for v in e)} |", flush=True)
+    for path in args.student:
+        approx, blind = student_mse(path, obs_t.astype(np.float64), act_t.astype(np.float64))
+        print(f"| {path}: A(F̂_S(o), o) | {approx:.4f} | |")
+        print(f"| {path}: A(0, o) | {blind:.4f} | |")
+
+
+if __name__ == "__main__":
+    main()
