@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 # Teacher observation layout (`evpilot_sim::observation`).
-CMD, HEIGHT, PREV_ACTION, DISTANCE_MAP = slice(0, 3), 3, slice(19, 23), 23
+CMD, PREV_ACTION, DISTANCE_MAP = slice(0, 3), slice(19, 23), 23
 STATE = slice(3, 19)  # height, rotation matrix, world velocity, body rates: the decoder's `full` state
 OBS_CLIP = 10.0  # the student's observation clip (`student_model.rs`)
 
@@ -130,7 +130,7 @@ def main():
     x, xt = (torch.tensor((o - mean) / std, dtype=torch.float32) for o in (obs, obs_t))
     y, yt = torch.tensor(act), torch.tensor(act_t)
     fits = [
-        ("MLP, full observation (the teacher's input)", lambda: mlp(DISTANCE_MAP + 10), slice(None)),
+        ("MLP, full observation (the teacher's input)", lambda: mlp(obs.shape[1]), slice(None)),
         ("MLP, no distance map (blind)", lambda: mlp(DISTANCE_MAP), slice(0, DISTANCE_MAP)),
         ("MLP, blind and no previous action", lambda: mlp(19), slice(0, 19)),
         ("A's shape, blind", Decoder, slice(None)),
