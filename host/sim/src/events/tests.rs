@@ -19,11 +19,22 @@ fn video(w: usize, h: usize, frames: usize, step: f64, seed: u64) -> (Vec<f32>, 
 
 /// Stacks of consecutive windows from the reference: events accumulated per window.
 fn reference_stacks(spec: EventStackSpec, sensor: &Sensor, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
+    reference_stacks_and_events(spec, sensor, first, frames, k).0
+}
+
+/// [`reference_stacks`] and every event they hold, in order.
+fn reference_stacks_and_events(
+    spec: EventStackSpec,
+    sensor: &Sensor,
+    first: &[f32],
+    frames: &[f32],
+    k: usize,
+) -> (Vec<Vec<u16>>, Vec<evpilot_core::event_stack::Event>) {
     let w = usize::from(spec.sensor_width);
     let pixels = first.len();
     let mut esim = sensor.reference(w, first, 0.0).unwrap();
     let dt = f64::from(WINDOW_US) / k as f64;
-    let mut stacks = Vec::new();
+    let (mut stacks, mut all) = (Vec::new(), Vec::new());
     for (win, chunk) in frames.chunks_exact(k * pixels).enumerate() {
         let t0 = win as f64 * f64::from(WINDOW_US);
         let times: Vec<f64> = (1..=k).map(|i| t0 + i as f64 * dt).collect();
@@ -34,8 +45,9 @@ fn reference_stacks(spec: EventStackSpec, sensor: &Sensor, first: &[f32], frames
         st.extend(&events);
         assert_eq!(st.stats().outside_window, 0);
         stacks.push(counts);
+        all.extend(events);
     }
-    stacks
+    (stacks, all)
 }
 
 fn band_stacks(spec: EventStackSpec, sensor: &Sensor, first: &[f32], frames: &[f32], k: usize) -> Vec<Vec<u16>> {
@@ -335,13 +347,9 @@ fn eight_bit_videos_with_level_ties_give_equal_stacks() {
         // A contrast that is exactly a log-ratio of 8-bit values makes ties frequent.
         let c = vec![(1e-3f32 + 120.0 / 255.0).ln() - (1e-3f32 + 100.0 / 255.0).ln(); w * h];
         let sensor = Thresholds::PerPixel(c).into();
-        let reference = reference_stacks(spec, &sensor, &first, &frames, k);
+        let (reference, events) = reference_stacks_and_events(spec, &sensor, &first, &frames, k);
         // A level reached at a frame time is stamped in the frame's last microsecond, where a crossing
         // between frames lands with probability 1 / 3000.
-        let mut esim = sensor.reference(w, &first, 0.0).unwrap();
-        let times: Vec<f64> = (1..=2 * k).map(|i| (i * dt) as f64).collect();
-        let mut events = Vec::new();
-        esim.frames(&frames, &times, &mut events).unwrap();
         ties += events.iter().filter(|e| (e.t_us as usize + 1).is_multiple_of(dt)).count();
         total += events.len();
         assert_eq!(band_stacks(spec, &sensor, &first, &frames, k), reference, "seed {seed}");
