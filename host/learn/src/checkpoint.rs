@@ -2,7 +2,7 @@
 //! (temporary file, then rename) so a crash never leaves a half-written checkpoint. Python opens them
 //! with `safetensors.numpy.load_file`.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -123,12 +123,35 @@ impl Checkpoint {
             })
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| self.bad(path, format!("{e:?}")))?;
-        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
-        let buf = safetensors::tensor::serialize(views, &Some(meta)).map_err(|e| self.bad(path, format!("{e:?}")))?;
+        let buf = safetensors::tensor::serialize(views, &None).map_err(|e| self.bad(path, format!("{e:?}")))?;
+        let buf = self.with_sorted_metadata(buf).map_err(|e| self.bad(path, e))?;
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
         write_atomic(path, &buf)
+    }
+
+    /// `file` (the crate's safetensors bytes, written without metadata) with `__metadata__` added and
+    /// every header key in sorted order. The crate writes the metadata in `HashMap` order, which
+    /// changes from run to run; sorted, the same checkpoint is the same bytes.
+    fn with_sorted_metadata(&self, file: Vec<u8>) -> Result<Vec<u8>, String> {
+        let (len, rest) = file.split_first_chunk::<8>().ok_or("no header length")?;
+        let len = usize::try_from(u64::from_le_bytes(*len)).map_err(|e| e.to_string())?;
+        let (header, data) = rest.split_at_checked(len).ok_or("header longer than the file")?;
+        let mut header: BTreeMap<String, serde_json::Value> =
+            serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+        if !self.metadata.is_empty() {
+            let meta = self.metadata.iter().map(|(k, v)| (k.clone(), serde_json::Value::from(v.as_str())));
+            header.insert("__metadata__".into(), serde_json::Value::Object(meta.collect()));
+        }
+        let mut header = serde_json::to_vec(&header).map_err(|e| format!("header: {e}"))?;
+        // The data starts 8-byte aligned, padded with spaces as the crate pads it.
+        header.resize(header.len().next_multiple_of(8), b' ');
+        let mut out = Vec::with_capacity(8 + header.len() + data.len());
+        out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+        out.extend_from_slice(&header);
+        out.extend_from_slice(data);
+        Ok(out)
     }
 
     /// Reads a checkpoint; any malformed content is a [`LearnError::Checkpoint`].
@@ -189,6 +212,29 @@ mod tests {
         let back = Checkpoint::load(&path).unwrap();
         assert_eq!(back, c);
         assert!(!tmp_path(&path).exists());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn the_same_checkpoint_is_the_same_bytes() {
+        let dir = std::env::temp_dir().join(format!("evpilot-ckpt-bytes-{}", std::process::id()));
+        let mut c = Checkpoint::default();
+        c.put_f32("w", vec![2], vec![1.0, -2.5]);
+        c.put_f64("mean", vec![0.5]);
+        for k in 0..12 {
+            c.metadata.insert(format!("key{k}"), format!("value {k}"));
+        }
+        let files: Vec<Vec<u8>> = (0..8)
+            .map(|i| {
+                let path = dir.join(format!("{i}.safetensors"));
+                c.save(&path).unwrap();
+                assert_eq!(Checkpoint::load(&path).unwrap(), c);
+                std::fs::read(&path).unwrap()
+            })
+            .collect();
+        assert!(files.iter().all(|f| *f == files[0]), "the bytes differ between saves");
+        let header_len = u64::from_le_bytes(files[0][..8].try_into().unwrap());
+        assert_eq!(header_len % 8, 0, "the data must start 8-byte aligned");
         std::fs::remove_dir_all(dir).unwrap();
     }
 
