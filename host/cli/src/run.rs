@@ -200,9 +200,12 @@ fn report(
         cfg.sim.task.eval_speed_mps,
         cfg.sim.task.success_distance_m
     );
-    let _ =
-        writeln!(r, "| Method | Success δ=0.04 | Mean vel. δ=0.04 [m/s] | Success δ=0.05 | Mean vel. δ=0.05 [m/s] |");
-    let _ = writeln!(r, "|---|---|---|---|---|");
+    let _ = writeln!(
+        r,
+        "| Method | Success δ=0.04 | Mean vel. δ=0.04 [m/s] | Success δ=0.05 | Mean vel. δ=0.05 [m/s] \
+         | Flight out of the camera's view |"
+    );
+    let _ = writeln!(r, "|---|---|---|---|---|---|");
     for m in methods {
         let mut row = format!("| {} ", m.report.policy);
         for d in TEST_DENSITIES_PER_M2 {
@@ -213,7 +216,7 @@ fn report(
                 None => row.push_str("| – | – "),
             }
         }
-        let _ = writeln!(r, "{row}|");
+        let _ = writeln!(r, "{row}| {} |", eval::percent(m.report.flight_out_of_view()));
     }
     for m in methods {
         let dir = m.plots;

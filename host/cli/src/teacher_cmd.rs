@@ -77,9 +77,19 @@ pub fn teacher_stage(cfg: &PipelineConfig, run_dir: &Path, resume: bool, force: 
     bar.finish();
     let report = eval_to_dir(&model, "PPO state teacher", &eval::paper_cases(), &policy, &stage.dir.join("eval"))?;
     print!("{}", summary_lines(&report));
+    if let Some(out) = report.flight_out_of_view().filter(|&f| f > OUT_OF_VIEW_WARN) {
+        tracing::warn!(
+            "the teacher flies outside the event camera's view in {} of its fast steps on the test forests: \
+             event students will not see where they fly (raise sim.reward.perception to keep the heading on the command)",
+            eval::percent(Some(out))
+        );
+    }
     stage.mark_done()?;
     Ok(files.teacher)
 }
+
+/// Share of the teacher's fast steps out of the camera's view above which the teacher stage warns.
+const OUT_OF_VIEW_WARN: f64 = 0.1;
 
 /// Arguments of `evpilot eval`.
 #[derive(Debug, clap::Args)]
@@ -177,8 +187,13 @@ pub fn summary_lines(r: &eval::EvalReport) -> String {
         .iter()
         .map(|s| {
             format!(
-                "δ = {}: success {:.2} ({} runs), mean velocity {:.2} m/s, crashes {:?}\n",
-                s.density_per_m2, s.success_rate, s.runs, s.mean_velocity_mps, s.crash_causes
+                "δ = {}: success {:.2} ({} runs), mean velocity {:.2} m/s, crashes {:?}, flight out of the camera's view {}\n",
+                s.density_per_m2,
+                s.success_rate,
+                s.runs,
+                s.mean_velocity_mps,
+                s.crash_causes,
+                eval::percent(s.flight_out_of_view)
             )
         })
         .collect()

@@ -1,12 +1,14 @@
 //! The evaluation harness every stage uses: fly a policy on the paper's 20 test forests (or on forests
 //! from user-given seeds and densities), one episode each, in parallel; summarise success rate, mean
-//! velocity, mean distance before a crash and crash causes per density; write JSON, markdown, one
-//! trajectory CSV and one top-down plot per run.
+//! velocity, mean distance before a crash, crash causes and how often the direction of flight lay
+//! outside the event camera's view per density; write JSON, markdown, one trajectory CSV and one
+//! top-down plot per run.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
+use evpilot_sim::math::Quat;
 use evpilot_sim::plot::{Flight, top_down_svg};
 use evpilot_sim::testset::{self, TestForest};
 use evpilot_sim::trajectory::{self, Sample};
@@ -86,6 +88,36 @@ pub struct RunResult {
     pub mean_speed_mps: f64,
     /// Episode length, control steps.
     pub steps: u32,
+    /// Steps flown faster than [`VIEW_MIN_SPEED_MPS`] (0 in files written before it was counted).
+    #[serde(default)]
+    pub fast_steps: u32,
+    /// Those of them whose direction of flight lay outside the camera's horizontal field of view.
+    #[serde(default)]
+    pub out_of_view_steps: u32,
+}
+
+/// Horizontal speed above which a step's direction of flight counts for the camera's view, m/s.
+pub const VIEW_MIN_SPEED_MPS: f64 = 3.0;
+
+/// ([`RunResult::fast_steps`], [`RunResult::out_of_view_steps`]) of a flight: the steps faster than
+/// [`VIEW_MIN_SPEED_MPS`], and those whose horizontal velocity points more than `hfov_deg / 2` away
+/// from the heading (the body x axis on the ground plane, the camera's axis). An event student cannot
+/// see where it flies in those; a teacher that flies so gives it nothing to learn from.
+pub fn flight_out_of_view(samples: &[Sample], hfov_deg: f64) -> (u32, u32) {
+    let cos_half = (0.5 * hfov_deg).to_radians().cos();
+    let (mut fast, mut out) = (0, 0);
+    for s in samples {
+        let [vx, vy, _] = s.vel_world_mps;
+        let speed = vx.hypot(vy);
+        if speed <= VIEW_MIN_SPEED_MPS {
+            continue;
+        }
+        let [w, x, y, z] = s.att_wxyz;
+        let [hx, hy] = Quat { w, x, y, z }.heading_xy();
+        fast += 1;
+        out += u32::from((vx * hx + vy * hy) / speed < cos_half);
+    }
+    (fast, out)
 }
 
 /// Summary of the runs at one density.
@@ -103,6 +135,9 @@ pub struct DensitySummary {
     pub mean_distance_before_crash_m: Option<f64>,
     /// Crash causes and their counts.
     pub crash_causes: BTreeMap<String, usize>,
+    /// Fraction of the runs' fast steps flown outside the camera's view (`None` without fast steps).
+    #[serde(default)]
+    pub flight_out_of_view: Option<f64>,
 }
 
 /// Everything one evaluation produced.
@@ -134,6 +169,7 @@ pub fn evaluate_with(
         std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: dir.to_path_buf(), source })?;
     }
     let success_m = model.cfg.task.success_distance_m;
+    let hfov_deg = model.cfg.camera.hfov_deg;
     // Fix the caller's LibTorch thread count before the workers lower the default for new threads.
     tch::get_num_threads();
     let runs = cases
@@ -143,6 +179,7 @@ pub fn evaluate_with(
             let scenario = case.scenario(model);
             let forest = out_dir.map(|_| scenario.forest.clone());
             let (samples, stats) = fly(case, scenario)?;
+            let (fast_steps, out_of_view_steps) = flight_out_of_view(&samples, hfov_deg);
             if let (Some(dir), Some(forest)) = (out_dir, forest) {
                 write_run(dir, case, &forest, &samples, &stats)?;
             }
@@ -156,6 +193,8 @@ pub fn evaluate_with(
                 progress_m: stats.progress_m,
                 mean_speed_mps: stats.mean_speed_mps(),
                 steps: stats.steps,
+                fast_steps,
+                out_of_view_steps,
             })
         })
         .collect::<Result<Vec<_>, LearnError>>()?;
@@ -229,6 +268,7 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
             for r in &crashed {
                 *crash_causes.entry(r.end.clone()).or_insert(0) += 1;
             }
+            let (fast, out) = rs.iter().fold((0, 0), |(f, o), r| (f + r.fast_steps, o + r.out_of_view_steps));
             DensitySummary {
                 density_per_m2: d,
                 runs: rs.len(),
@@ -237,9 +277,15 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
                 mean_distance_before_crash_m: (!crashed.is_empty())
                     .then(|| crashed.iter().map(|r| r.progress_m).sum::<f64>() / crashed.len() as f64),
                 crash_causes,
+                flight_out_of_view: (fast > 0).then(|| f64::from(out) / f64::from(fast)),
             }
         })
         .collect()
+}
+
+/// A fraction as a whole percentage, `–` when there is none.
+pub fn percent(fraction: Option<f64>) -> String {
+    fraction.map_or("–".to_owned(), |f| format!("{:.0} %", 100.0 * f))
 }
 
 fn is_crash_label(end: &str) -> bool {
@@ -247,6 +293,13 @@ fn is_crash_label(end: &str) -> bool {
 }
 
 impl EvalReport {
+    /// Fraction of all runs' fast steps flown outside the camera's view (`None` without fast steps).
+    pub fn flight_out_of_view(&self) -> Option<f64> {
+        let fast: u32 = self.runs.iter().map(|r| r.fast_steps).sum();
+        let out: u32 = self.runs.iter().map(|r| r.out_of_view_steps).sum();
+        (fast > 0).then(|| f64::from(out) / f64::from(fast))
+    }
+
     /// Success rate and mean velocity at `density` (the paper's table cells), if it was evaluated.
     pub fn at(&self, density: f64) -> Option<&DensitySummary> {
         self.per_density.iter().find(|s| s.density_per_m2 == density)
@@ -258,16 +311,18 @@ impl EvalReport {
         let _ = writeln!(m, "# Evaluation: {}\n\nCommand +x at {} m/s.\n", self.policy, self.command_speed_mps);
         let _ = writeln!(
             m,
-            "| δ [trees/m²] | Runs | Success rate | Mean velocity [m/s] | Mean distance before crash [m] | Crash causes |"
+            "| δ [trees/m²] | Runs | Success rate | Mean velocity [m/s] | Mean distance before crash [m] | Crash causes \
+             | Flight out of the camera's view |"
         );
-        let _ = writeln!(m, "|---|---|---|---|---|---|");
+        let _ = writeln!(m, "|---|---|---|---|---|---|---|");
         for s in &self.per_density {
             let dist = s.mean_distance_before_crash_m.map_or("–".to_owned(), |d| format!("{d:.1}"));
             let causes: Vec<String> = s.crash_causes.iter().map(|(k, v)| format!("{k} {v}")).collect();
             let causes = if causes.is_empty() { "–".to_owned() } else { causes.join(", ") };
+            let view = percent(s.flight_out_of_view);
             let _ = writeln!(
                 m,
-                "| {} | {} | {:.2} | {:.2} | {dist} | {causes} |",
+                "| {} | {} | {:.2} | {:.2} | {dist} | {causes} | {view} |",
                 s.density_per_m2, s.runs, s.success_rate, s.mean_velocity_mps
             );
         }
@@ -370,6 +425,8 @@ mod tests {
             progress_m,
             mean_speed_mps: 2.0,
             steps: 10,
+            fast_steps: 8,
+            out_of_view_steps: if d == 0.05 { 2 } else { 0 },
         };
         let runs = [run(0.05, "tree", false, 10.0), run(0.04, "success", true, 41.0), run(0.05, "ground", false, 20.0)];
         let s = summarise(&runs);
@@ -378,5 +435,32 @@ mod tests {
         assert_eq!(s[1].success_rate, 0.0);
         assert_eq!(s[1].mean_distance_before_crash_m, Some(15.0));
         assert_eq!(s[1].crash_causes, BTreeMap::from([("ground".into(), 1), ("tree".into(), 1)]));
+        assert_eq!((s[0].flight_out_of_view, s[1].flight_out_of_view), (Some(0.0), Some(0.25)));
+    }
+
+    /// A sample flying at `speed_mps` along world +x with the heading `yaw_deg` counter-clockwise.
+    fn flying(speed_mps: f64, yaw_deg: f64) -> Sample {
+        let half = 0.5 * yaw_deg.to_radians();
+        Sample {
+            t_s: 0.0,
+            pos_world_m: [0.0; 3],
+            vel_world_mps: [speed_mps, 0.0, 0.0],
+            att_wxyz: [half.cos(), 0.0, 0.0, half.sin()],
+            omega_body_rad_s: [0.0; 3],
+            action: [0.0; 4],
+            reward: 0.0,
+        }
+    }
+
+    #[test]
+    fn flight_out_of_view_compares_the_direction_of_flight_with_the_cameras_half_field_of_view() {
+        let samples = [flying(8.0, 0.0), flying(8.0, -40.0), flying(8.0, 50.0), flying(8.0, -62.0), flying(2.0, 90.0)];
+        assert_eq!(flight_out_of_view(&samples, 90.0), (4, 2));
+        assert_eq!(flight_out_of_view(&samples, 130.0), (4, 0));
+        assert_eq!(flight_out_of_view(&samples, 60.0), (4, 3));
+        // Straight along the command with the heading on it: always in view.
+        let model = EnvModel::new(SimConfig::default()).unwrap();
+        let free = fly_in(&model, Vec::new());
+        assert!(free.fast_steps > 100 && free.out_of_view_steps == 0, "{free:?}");
     }
 }
