@@ -5,10 +5,14 @@ Fits small MLPs (PyTorch from the `torch` wheel that `.ci/setup` installs) to th
 actions from parts of the teacher observation, on the shards the offline stage trains on, and reports
 the action MSE on its held-out shards (the last `--holdout-fraction`, as `evpilot offline` splits
 them). The blind fits see no distance map and no events: what an event student must beat for its
-perception to count. With `--student`, it also evaluates students' shared decoder A on the held-out
-rows, fed by the approximate student F̂_S(o) and by zero features (A's blind part).
+perception to count. It first prints where the teacher points the camera: how often the direction
+of flight lies outside the image. With `--student`, it also evaluates students' shared decoder A on the held-out
+rows, fed by the approximate student F̂_S(o) and by zero features (A's blind part). With `--features`
+(an offline stage's `features.safetensors`, h_S of every row), it asks what the event features add:
+a blind MLP that also sees h_S, and how much of the distance map h_S predicts.
 
-    python3 tools/action_floor.py runs/quick --student runs/quick/offline/student.safetensors
+    python3 tools/action_floor.py runs/quick --student runs/quick/offline/student.safetensors \
+        --features runs/quick/offline/features.safetensors
 
 Every draw is seeded (`--seed`): the same command prints the same numbers on the same CPU.
 """
@@ -57,10 +61,11 @@ class Decoder(torch.nn.Module):
         return torch.tanh(self.head2(r(self.head1(r(self.fusion(z))))))
 
 
-def mlp(n_in):
-    """Two hidden layers of 256, tanh output (actions are in [-1, 1])."""
+def mlp(n_in, n_out=4, tanh=True):
+    """Two hidden layers of 256; a tanh output by default (actions are in [-1, 1])."""
     lin = torch.nn.Linear
-    return torch.nn.Sequential(lin(n_in, 256), torch.nn.ReLU(), lin(256, 256), torch.nn.ReLU(), lin(256, 4), torch.nn.Tanh())
+    layers = [lin(n_in, 256), torch.nn.ReLU(), lin(256, 256), torch.nn.ReLU(), lin(256, n_out)]
+    return torch.nn.Sequential(*layers, *([torch.nn.Tanh()] if tanh else []))
 
 
 def fit(make, x, y, xt, yt, steps, batch, seed):
@@ -114,10 +119,56 @@ def student_mse(path: Path, obs, act):
     return ((decoder(h) - act) ** 2).mean(), ((decoder(np.zeros_like(h)) - act) ** 2).mean()
 
 
+def wrap_deg(a):
+    """Angles in radians to degrees in [-180, 180)."""
+    return (np.degrees(a) + 180.0) % 360.0 - 180.0
+
+
+def heading_report(obs, hfov_deg, min_speed_mps=3.0):
+    """Prints where the teacher points its body x axis (the camera's axis) on the rows flying faster
+    than `min_speed_mps`: its heading from the command, and the direction of flight from the heading,
+    against the camera's half field of view. An event student cannot see where it flies when the
+    teacher it imitates flies outside the image."""
+    r = obs[:, STATE][:, 1:10].reshape(-1, 3, 3)  # body → world, row-major: column 0 is the body x axis
+    cmd = np.einsum("nij,nj->ni", r, obs[:, CMD])  # the command in the world frame
+    v = obs[:, STATE][:, 10:13]
+    fast = np.hypot(v[:, 0], v[:, 1]) > min_speed_mps
+    heading = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    off_cmd = wrap_deg(heading - np.arctan2(cmd[:, 1], cmd[:, 0]))[fast]
+    flight = wrap_deg(np.arctan2(v[:, 1], v[:, 0]) - heading)[fast]
+    pct = lambda a: " / ".join(f"{x:.0f}" for x in np.percentile(a, [5, 50, 95]))
+    print(f"heading − command [deg], 5th / 50th / 95th percentile: {pct(off_cmd)}; direction of flight − heading: "
+          f"{pct(flight)}; outside the camera's ±{hfov_deg / 2:g}°: {np.mean(np.abs(flight) > hfov_deg / 2):.0%} "
+          f"of {fast.sum()} rows faster than {min_speed_mps:g} m/s")
+
+
+def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, args):
+    """Prints what the event features h_S at `path` (train rows, then held-out rows) add to the blind
+    observation `x`, and how much of the distance map `dmap` (scaled as the auxiliary decoder's
+    target) they predict."""
+    h = torch.tensor(safetensors(path)["h_S"], dtype=torch.float32)
+    if len(h) != len(x) + len(xt):
+        raise SystemExit(f"{path}: {len(h)} feature rows, the dataset has {len(x) + len(xt)}")
+    mean, std = h[: len(x)].mean(0), h[: len(x)].std(0) + 1e-6
+    h, ht = (h[: len(x)] - mean) / std, (h[len(x) :] - mean) / std
+    blind = slice(0, DISTANCE_MAP)
+    e = fit(lambda: mlp(DISTANCE_MAP + h.shape[1]), torch.cat([x[:, blind], h], 1), y,
+            torch.cat([xt[:, blind], ht], 1), yt, args.steps, args.batch, args.seed)
+    print(f"| MLP, blind + h_S ({path}) | {e.mean():.4f} | {', '.join(f'{v:.4f}' for v in e)} |", flush=True)
+    var = dmap_t.var(0).mean().item()
+    for name, cols in [("h_S", None), ("blind + h_S", blind)]:
+        a, at = (h, ht) if cols is None else (torch.cat([x[:, cols], h], 1), torch.cat([xt[:, cols], ht], 1))
+        e = fit(lambda: mlp(a.shape[1], dmap.shape[1], tanh=False), a, dmap, at, dmap_t, args.steps, args.batch, args.seed)
+        print(f"| scaled distance map from {name}: MSE {e.mean():.4f} "
+              f"(held-out variance {var:.4f}, explained {1 - e.mean() / var:.2f}) | | |", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run", type=Path, help="run directory with a dataset/ (e.g. runs/quick)")
     ap.add_argument("--student", type=Path, action="append", default=[], help="student.safetensors to evaluate")
+    ap.add_argument("--features", type=Path, action="append", default=[], help="features.safetensors (h_S) to probe")
+    ap.add_argument("--camera-hfov-deg", type=float, default=90.0, help="[sim.camera] hfov_deg")
     ap.add_argument("--holdout-fraction", type=float, default=0.1, help="[offline] holdout_fraction")
     ap.add_argument("--steps", type=int, default=2000, help="batches per fit (the quick offline stage: 2000)")
     ap.add_argument("--batch", type=int, default=128, help="rows per batch (the quick offline stage: 16 × 8)")
@@ -126,6 +177,7 @@ def main():
     torch.set_num_threads(1)
     obs, act, obs_t, act_t = load_rows(args.run, args.holdout_fraction)
     print(f"{len(obs)} training rows, {len(obs_t)} held-out rows; held-out action variance {act_t.var(0).mean():.4f}")
+    heading_report(obs, args.camera_hfov_deg)
     mean, std = obs.mean(0), obs.std(0) + 1e-6
     x, xt = (torch.tensor((o - mean) / std, dtype=torch.float32) for o in (obs, obs_t))
     y, yt = torch.tensor(act), torch.tensor(act_t)
@@ -140,6 +192,11 @@ def main():
     for name, make, cols in fits:
         e = fit(make, x[:, cols], y, xt[:, cols], yt, args.steps, args.batch, args.seed)
         print(f"| {name} | {e.mean():.4f} | {', '.join(f'{v:.4f}' for v in e)} |", flush=True)
+    # As the auxiliary decoder's target: metres over the largest training value (`offline::max_or_one`).
+    scale = max(float(obs[:, DISTANCE_MAP:].max()), 1e-6)
+    dmap, dmap_t = (torch.tensor(o[:, DISTANCE_MAP:] / scale, dtype=torch.float32) for o in (obs, obs_t))
+    for path in args.features:
+        feature_fits(path, x, y, xt, yt, dmap, dmap_t, args)
     for path in args.student:
         approx, blind = student_mse(path, obs_t.astype(np.float64), act_t.astype(np.float64))
         print(f"| {path}: A(F̂_S(o), o) | {approx:.4f} | |")

@@ -201,7 +201,10 @@ pub struct RewardWeights {
     pub action_change: f64,
     /// λ_br, body-rate magnitude.
     pub body_rate: f64,
-    /// λ_perc, heading aligned with the command.
+    /// λ_perc, heading aligned with the command. The heading is free in the dynamics, so this term
+    /// alone keeps the camera looking where the quadrotor flies: at 0.05 the quick teacher flew with
+    /// its heading 62° off the command, the direction of flight out of the camera's view in half its
+    /// steps; at 0.5 hovering earns more than progress and the teacher learns to fly slowly.
     pub perception: f64,
     /// λ_obs_dist, proximity of trees in the field of view.
     pub obstacle: f64,
@@ -211,7 +214,7 @@ pub struct RewardWeights {
 
 impl Default for RewardWeights {
     fn default() -> Self {
-        Self { progress: 1.0, action_change: 0.02, body_rate: 0.01, perception: 0.05, obstacle: 0.1, crash: 2.0 }
+        Self { progress: 1.0, action_change: 0.02, body_rate: 0.01, perception: 0.15, obstacle: 0.1, crash: 2.0 }
     }
 }
 
