@@ -268,7 +268,6 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
             for r in &crashed {
                 *crash_causes.entry(r.end.clone()).or_insert(0) += 1;
             }
-            let (fast, out) = rs.iter().fold((0, 0), |(f, o), r| (f + r.fast_steps, o + r.out_of_view_steps));
             DensitySummary {
                 density_per_m2: d,
                 runs: rs.len(),
@@ -277,10 +276,16 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
                 mean_distance_before_crash_m: (!crashed.is_empty())
                     .then(|| crashed.iter().map(|r| r.progress_m).sum::<f64>() / crashed.len() as f64),
                 crash_causes,
-                flight_out_of_view: (fast > 0).then(|| f64::from(out) / f64::from(fast)),
+                flight_out_of_view: out_of_view_share(rs.iter().copied()),
             }
         })
         .collect()
+}
+
+/// Fraction of the fast steps of `runs` flown outside the camera's view (`None` without fast steps).
+fn out_of_view_share<'a>(runs: impl Iterator<Item = &'a RunResult>) -> Option<f64> {
+    let (fast, out) = runs.fold((0, 0), |(f, o), r| (f + r.fast_steps, o + r.out_of_view_steps));
+    (fast > 0).then(|| f64::from(out) / f64::from(fast))
 }
 
 /// A fraction as a whole percentage, `–` when there is none.
@@ -295,9 +300,7 @@ fn is_crash_label(end: &str) -> bool {
 impl EvalReport {
     /// Fraction of all runs' fast steps flown outside the camera's view (`None` without fast steps).
     pub fn flight_out_of_view(&self) -> Option<f64> {
-        let fast: u32 = self.runs.iter().map(|r| r.fast_steps).sum();
-        let out: u32 = self.runs.iter().map(|r| r.out_of_view_steps).sum();
-        (fast > 0).then(|| f64::from(out) / f64::from(fast))
+        out_of_view_share(self.runs.iter())
     }
 
     /// Success rate and mean velocity at `density` (the paper's table cells), if it was evaluated.
