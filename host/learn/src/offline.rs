@@ -431,7 +431,7 @@ pub fn walk(student: &Student, seqs: &EventSequences, lanes: usize, visit: &mut 
     let mut state = student.nets.encoder.initial_state();
     tch::no_grad(|| {
         for rows in seqs.lanes(lanes) {
-            state.reset_lanes(&keep_mask(seqs, &rows, dev));
+            reset_at_starts(seqs, &mut state, &rows, dev);
             let x = seqs.event_batch(&rows, student.cfg.event_clip, dev);
             let h = student.nets.encoder.forward_t(&x, &mut state, false);
             visit(&rows, &h)?;
