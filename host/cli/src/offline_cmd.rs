@@ -138,6 +138,7 @@ pub fn offline_stage(
         &format!("{name} {{bar:30}} {{pos}}/{{len}} iterations [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let mut held = String::new();
+    let resume = stage.start(resume)?;
     let out = offline::train(&ds, real, &cfg.student, &off, cfg.seed, &stage.dir, resume, &mut |row| {
         let l = &row.losses;
         if let Some(h) = row.holdout {

@@ -178,6 +178,7 @@ pub fn online_stage(
         &format!("{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let frames_before = frames_rendered();
+    let resume = stage.start(resume)?;
     let out = online::train(
         &model,
         &teacher,

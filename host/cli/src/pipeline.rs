@@ -164,6 +164,30 @@ impl Stage {
         std::fs::read_to_string(self.dir.join(".done")).is_ok_and(|h| h.trim() == self.hash)
     }
 
+    /// Starts (or restarts) the training of a stage: whether it may continue from the checkpoints in
+    /// its directory, which holds only when `resume` is asked for and they belong to an unfinished
+    /// run of this config hash (a checkpoint of another config, or of a finished run, would be taken
+    /// up where it stopped and its result passed off as this config's). Records the hash in
+    /// `.started` and clears the finished mark before training.
+    pub fn start(&self, resume: bool) -> Result<bool> {
+        let started = std::fs::read_to_string(self.dir.join(".started")).ok();
+        let same = started.as_deref().is_some_and(|h| h.trim() == self.hash);
+        let done = self.is_done();
+        if resume && !same && std::fs::read_dir(&self.dir).is_ok_and(|mut d| d.next().is_some()) {
+            let of = started.as_deref().map_or("an unrecorded config".to_owned(), |h| format!("config {}", h.trim()));
+            tracing::warn!("{}: checkpoints of {of}, not {}: starting over", self.dir.display(), self.hash);
+        }
+        std::fs::create_dir_all(&self.dir).with_context(|| format!("creating {}", self.dir.display()))?;
+        let done_path = self.dir.join(".done");
+        if let Err(e) = std::fs::remove_file(&done_path)
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            return Err(e).with_context(|| format!("removing {}", done_path.display()));
+        }
+        write_atomic(&self.dir.join(".started"), self.hash.as_bytes())?;
+        Ok(resume && same && !done)
+    }
+
     /// Marks the stage finished (atomically: temp file + rename).
     pub fn mark_done(&self) -> Result<()> {
         write_atomic(&self.dir.join(".done"), self.hash.as_bytes())
@@ -268,5 +292,23 @@ mod tests {
         changed.offline.iterations += 1;
         assert_ne!(h(&quick, StageDeps::OFFLINE), h(&changed, StageDeps::OFFLINE));
         assert_eq!(h(&quick, StageDeps::DATASET), h(&changed, StageDeps::DATASET));
+    }
+
+    #[test]
+    fn a_stage_resumes_only_an_unfinished_run_of_its_own_config() {
+        let run_dir = std::env::temp_dir().join(format!("evpilot-stage-start-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&run_dir);
+        let (a, b) = (Stage::new(&run_dir, "online", "aaaa"), Stage::new(&run_dir, "online", "bbbb"));
+        assert!(!a.start(true).unwrap(), "nothing to resume in a new directory");
+        std::fs::write(a.dir.join("last.safetensors"), b"checkpoint").unwrap();
+        assert!(a.start(true).unwrap(), "an interrupted run of the same config resumes");
+        assert!(!a.start(false).unwrap(), "not without --resume");
+        assert!(!b.start(true).unwrap(), "another config's checkpoint is not taken up");
+        assert!(!a.start(true).unwrap(), "nor is the first config's after the second started");
+        a.finish(&"summary").unwrap();
+        assert!(a.is_done());
+        assert!(!a.start(true).unwrap(), "a finished run is trained again from the start (--force)");
+        assert!(!a.is_done(), "and is no longer marked finished while it trains");
+        std::fs::remove_dir_all(&run_dir).unwrap();
     }
 }
