@@ -76,9 +76,9 @@ fn link_tree(from: &Path, to: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Success and mean velocity at δ = `d`, as table cells.
+/// Success (with its 95 % interval) and mean velocity at δ = `d`, as table cells.
 fn cells(r: &EvalReport, d: f64) -> String {
-    r.at(d).map_or("| – | – ".into(), |s| format!("| {:.2} | {:.2} ", s.success_rate, s.mean_velocity_mps))
+    r.at(d).map_or("| – | – ".into(), |s| format!("| {} | {:.2} ", s.success_text(), s.mean_velocity_mps))
 }
 
 /// Mean distance flown (progress along the command) over every test forest, m.
@@ -154,7 +154,8 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let _ = writeln!(
         r,
         "# evpilot experiment `paper`, run `{}`\n\nConfig hash `{}`, seed {}; the paper's 20 test forests (10 per δ, \
-         fixed seeds); every number from this run's stages (`{}`).\n",
+         fixed seeds); every number from this run's stages (`{}`). Success rates come with their 95 % Wilson \
+         interval in brackets where a table has room: with 10 forests per δ it spans about ±0.25.\n",
         cfg.name,
         cfg.hash()?,
         cfg.seed,

@@ -202,8 +202,13 @@ fn report(
     );
     let _ = writeln!(
         r,
-        "| Method | Success δ=0.04 | Mean vel. δ=0.04 [m/s] | Success δ=0.05 | Mean vel. δ=0.05 [m/s] \
-         | Flight out of the camera's view |"
+        "In brackets, the success rate's 95 % Wilson interval: with 10 forests per δ, methods whose \
+         intervals overlap are not told apart by this table.\n"
+    );
+    let _ = writeln!(
+        r,
+        "| Method | Success δ=0.04 (95 % interval) | Mean vel. δ=0.04 [m/s] | Success δ=0.05 (95 % interval) \
+         | Mean vel. δ=0.05 [m/s] | Flight out of the camera's view |"
     );
     let _ = writeln!(r, "|---|---|---|---|---|---|");
     for m in methods {
@@ -211,7 +216,7 @@ fn report(
         for d in TEST_DENSITIES_PER_M2 {
             match m.report.at(d) {
                 Some(s) => {
-                    let _ = write!(row, "| {:.2} | {:.2} ", s.success_rate, s.mean_velocity_mps);
+                    let _ = write!(row, "| {} | {:.2} ", s.success_text(), s.mean_velocity_mps);
                 }
                 None => row.push_str("| – | – "),
             }

@@ -188,9 +188,9 @@ pub fn summary_lines(r: &eval::EvalReport) -> String {
         .iter()
         .map(|s| {
             format!(
-                "δ = {}: success {:.2} ({} runs), mean velocity {:.2} m/s, crashes {:?}, flight out of the camera's view {}\n",
+                "δ = {}: success {} ({} runs, 95 % interval), mean velocity {:.2} m/s, crashes {:?}, flight out of the camera's view {}\n",
                 s.density_per_m2,
-                s.success_rate,
+                s.success_text(),
                 s.runs,
                 s.mean_velocity_mps,
                 s.crash_causes,

@@ -288,6 +288,36 @@ fn out_of_view_share<'a>(runs: impl Iterator<Item = &'a RunResult>) -> Option<f6
     (fast > 0).then(|| f64::from(out) / f64::from(fast))
 }
 
+/// The Wilson score interval of a success rate at 95 % confidence, `(low, high)`, for `successes` of
+/// `runs` (`(0, 1)` without runs). With the paper's 10 forests per density it is about ±0.25 wide:
+/// differences of one or two forests between methods are within it.
+pub fn wilson_interval_95(successes: usize, runs: usize) -> (f64, f64) {
+    if runs == 0 {
+        return (0.0, 1.0);
+    }
+    const Z: f64 = 1.959_963_984_540_054; // the standard normal's 97.5 % quantile
+    let (n, p) = (runs as f64, successes as f64 / runs as f64);
+    let centre = (p + Z * Z / (2.0 * n)) / (1.0 + Z * Z / n);
+    let half = Z / (1.0 + Z * Z / n) * (p * (1.0 - p) / n + Z * Z / (4.0 * n * n)).sqrt();
+    // At 0 and at `runs` successes a bound is exactly 0 or 1; rounding would leave it a hair inside.
+    let low = if successes == 0 { 0.0 } else { (centre - half).max(0.0) };
+    let high = if successes >= runs { 1.0 } else { (centre + half).min(1.0) };
+    (low, high)
+}
+
+impl DensitySummary {
+    /// The success rate's 95 % Wilson interval ([`wilson_interval_95`]).
+    pub fn success_interval_95(&self) -> (f64, f64) {
+        wilson_interval_95((self.success_rate * self.runs as f64).round() as usize, self.runs)
+    }
+
+    /// The success rate with its 95 % interval, e.g. `0.40 (0.17–0.69)`.
+    pub fn success_text(&self) -> String {
+        let (lo, hi) = self.success_interval_95();
+        format!("{:.2} ({lo:.2}–{hi:.2})", self.success_rate)
+    }
+}
+
 /// A fraction as a whole percentage, `–` when there is none.
 pub fn percent(fraction: Option<f64>) -> String {
     fraction.map_or("–".to_owned(), |f| format!("{:.0} %", 100.0 * f))
@@ -314,8 +344,8 @@ impl EvalReport {
         let _ = writeln!(m, "# Evaluation: {}\n\nCommand +x at {} m/s.\n", self.policy, self.command_speed_mps);
         let _ = writeln!(
             m,
-            "| δ [trees/m²] | Runs | Success rate | Mean velocity [m/s] | Mean distance before crash [m] | Crash causes \
-             | Flight out of the camera's view |"
+            "| δ [trees/m²] | Runs | Success rate (95 % interval) | Mean velocity [m/s] | Mean distance before crash [m] \
+             | Crash causes | Flight out of the camera's view |"
         );
         let _ = writeln!(m, "|---|---|---|---|---|---|---|");
         for s in &self.per_density {
@@ -325,8 +355,11 @@ impl EvalReport {
             let view = percent(s.flight_out_of_view);
             let _ = writeln!(
                 m,
-                "| {} | {} | {:.2} | {:.2} | {dist} | {causes} | {view} |",
-                s.density_per_m2, s.runs, s.success_rate, s.mean_velocity_mps
+                "| {} | {} | {} | {:.2} | {dist} | {causes} | {view} |",
+                s.density_per_m2,
+                s.runs,
+                s.success_text(),
+                s.mean_velocity_mps
             );
         }
         let _ = writeln!(
@@ -388,6 +421,34 @@ mod tests {
         let case = EvalCase { index: 0, density_per_m2: 0.04, seed: 1 };
         let report = evaluate_with(model, "straight", &[case], &fly, None, &|| ()).unwrap();
         report.runs[0].clone()
+    }
+
+    #[test]
+    fn the_success_interval_is_wilsons_as_newcombe_tabulates_it() {
+        // Newcombe (1998), Statistics in Medicine 17:857, Table I, method 3 (Wilson score, no
+        // continuity correction), to the 4 decimals printed there.
+        for (k, n, lo, hi) in
+            [(81, 263, 0.2553, 0.3662), (15, 148, 0.0624, 0.1605), (0, 20, 0.0, 0.1611), (1, 29, 0.0061, 0.1718)]
+        {
+            let (l, h) = wilson_interval_95(k, n);
+            assert!((l - lo).abs() < 5e-5 && (h - hi).abs() < 5e-5, "{k}/{n}: ({l:.5}, {h:.5}), table ({lo}, {hi})");
+        }
+        for k in 0..=10 {
+            let ((l, h), (l2, h2)) = (wilson_interval_95(k, 10), wilson_interval_95(10 - k, 10));
+            assert!((l - (1.0 - h2)).abs() < 1e-12 && (h - (1.0 - l2)).abs() < 1e-12, "symmetric in k ↔ n − k");
+            assert!(l <= k as f64 / 10.0 && k as f64 / 10.0 <= h, "holds the rate");
+        }
+        let s = DensitySummary {
+            density_per_m2: 0.04,
+            runs: 10,
+            success_rate: 0.4,
+            mean_velocity_mps: 8.0,
+            mean_distance_before_crash_m: None,
+            crash_causes: BTreeMap::new(),
+            flight_out_of_view: None,
+        };
+        assert_eq!(s.success_text(), "0.40 (0.17–0.69)");
+        assert_eq!(wilson_interval_95(0, 0), (0.0, 1.0));
     }
 
     #[test]
