@@ -138,7 +138,8 @@ pub fn offline_stage(
         &format!("{name} {{bar:30}} {{pos}}/{{len}} iterations [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let mut held = String::new();
-    let resume = stage.start(resume)?;
+    let key = cfg.stage_hash_without(StageDeps::OFFLINE, |c| c.offline.iterations = 0)?;
+    let resume = stage.start(resume, &key, off.iterations)?;
     let out = offline::train(&ds, real, &cfg.student, &off, cfg.seed, &stage.dir, resume, &mut |row| {
         let l = &row.losses;
         if let Some(h) = row.holdout {

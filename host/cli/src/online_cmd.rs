@@ -178,7 +178,8 @@ pub fn online_stage(
         &format!("{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let frames_before = frames_rendered();
-    let resume = stage.start(resume)?;
+    let key = cfg.stage_hash_without(StageDeps::ONLINE, |c| c.online.rounds = 0)?;
+    let resume = stage.start(resume, &key, online.rounds)?;
     let out = online::train(
         &model,
         &teacher,

@@ -83,6 +83,14 @@ impl PipelineConfig {
         Ok(fnv1a(self.resolved_toml()?.as_bytes()))
     }
 
+    /// [`PipelineConfig::stage_hash`] of this config with `unset` applied (e.g. a trainer's length
+    /// zeroed): the identity of a training run whose length may still grow.
+    pub fn stage_hash_without(&self, deps: StageDeps, unset: impl FnOnce(&mut Self)) -> Result<String> {
+        let mut c = self.clone();
+        unset(&mut c);
+        c.stage_hash(deps)
+    }
+
     /// FNV-1a 64 of the resolved config sections a stage depends on (dotted paths such as `seed`,
     /// `sim.world`, `teacher`): a stage is re-run only when one of its inputs changed.
     pub fn stage_hash(&self, deps: StageDeps) -> Result<String> {
@@ -165,17 +173,27 @@ impl Stage {
     }
 
     /// Starts (or restarts) the training of a stage: whether it may continue from the checkpoints in
-    /// its directory, which holds only when `resume` is asked for and they belong to an unfinished
-    /// run of this config hash (a checkpoint of another config, or of a finished run, would be taken
-    /// up where it stopped and its result passed off as this config's). Records the hash in
-    /// `.started` and clears the finished mark before training.
-    pub fn start(&self, resume: bool) -> Result<bool> {
-        let started = std::fs::read_to_string(self.dir.join(".started")).ok();
-        let same = started.as_deref().is_some_and(|h| h.trim() == self.hash);
-        let done = self.is_done();
-        if resume && !same && std::fs::read_dir(&self.dir).is_ok_and(|mut d| d.next().is_some()) {
-            let of = started.as_deref().map_or("an unrecorded config".to_owned(), |h| format!("config {}", h.trim()));
-            tracing::warn!("{}: checkpoints of {of}, not {}: starting over", self.dir.display(), self.hash);
+    /// its directory. That holds only when `resume` is asked for and they were written for the same
+    /// `key` (the stage's inputs but its length, [`PipelineConfig::stage_hash_without`]) and a length
+    /// no longer than `length`, and not for a finished run of this very hash (`--force`): a
+    /// checkpoint of another config, or of a longer run, would be taken up where it stopped and its
+    /// result passed off as this config's. Raising the length alone continues the run. Records the
+    /// key and length in `.started` and clears the finished mark before training.
+    pub fn start(&self, resume: bool, key: &str, length: usize) -> Result<bool> {
+        let path = self.dir.join(".started");
+        let started = std::fs::read_to_string(&path).ok();
+        let recorded = started.as_deref().and_then(|s| {
+            let (k, n) = s.trim().split_once(' ')?;
+            Some((k.to_owned(), n.parse::<usize>().ok()?))
+        });
+        let fits = recorded.as_ref().is_some_and(|(k, n)| k == key && *n <= length);
+        let allowed = resume && fits && !self.is_done();
+        if resume && !allowed && std::fs::read_dir(&self.dir).is_ok_and(|mut d| d.next().is_some()) {
+            let of = recorded.map_or("an unrecorded config".to_owned(), |(k, n)| format!("config {k}, length {n}"));
+            tracing::warn!(
+                "{}: checkpoints of {of}, not of config {key} up to length {length} (or finished): starting over",
+                self.dir.display()
+            );
         }
         std::fs::create_dir_all(&self.dir).with_context(|| format!("creating {}", self.dir.display()))?;
         let done_path = self.dir.join(".done");
@@ -184,8 +202,8 @@ impl Stage {
         {
             return Err(e).with_context(|| format!("removing {}", done_path.display()));
         }
-        write_atomic(&self.dir.join(".started"), self.hash.as_bytes())?;
-        Ok(resume && same && !done)
+        write_atomic(&path, format!("{key} {length}").as_bytes())?;
+        Ok(allowed)
     }
 
     /// Marks the stage finished (atomically: temp file + rename).
@@ -298,17 +316,23 @@ mod tests {
     fn a_stage_resumes_only_an_unfinished_run_of_its_own_config() {
         let run_dir = std::env::temp_dir().join(format!("evpilot-stage-start-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&run_dir);
-        let (a, b) = (Stage::new(&run_dir, "online", "aaaa"), Stage::new(&run_dir, "online", "bbbb"));
-        assert!(!a.start(true).unwrap(), "nothing to resume in a new directory");
-        std::fs::write(a.dir.join("last.safetensors"), b"checkpoint").unwrap();
-        assert!(a.start(true).unwrap(), "an interrupted run of the same config resumes");
-        assert!(!a.start(false).unwrap(), "not without --resume");
-        assert!(!b.start(true).unwrap(), "another config's checkpoint is not taken up");
-        assert!(!a.start(true).unwrap(), "nor is the first config's after the second started");
-        a.finish(&"summary").unwrap();
-        assert!(a.is_done());
-        assert!(!a.start(true).unwrap(), "a finished run is trained again from the start (--force)");
-        assert!(!a.is_done(), "and is no longer marked finished while it trains");
+        // Stages of three config hashes: "a2" and "a3" differ only in their length (key "k").
+        let stage = |hash| Stage::new(&run_dir, "online", hash);
+        let (a2, a3, b) = (stage("a2"), stage("a3"), stage("b2"));
+        assert!(!a2.start(true, "k", 2).unwrap(), "nothing to resume in a new directory");
+        std::fs::write(a2.dir.join("last.safetensors"), b"checkpoint").unwrap();
+        assert!(a2.start(true, "k", 2).unwrap(), "an interrupted run of the same config resumes");
+        assert!(!a2.start(false, "k", 2).unwrap(), "not without --resume");
+        assert!(a3.start(true, "k", 3).unwrap(), "a longer run of the same config continues it");
+        assert!(!a2.start(true, "k", 2).unwrap(), "a shorter one does not: its checkpoint may be past the end");
+        assert!(!b.start(true, "other", 2).unwrap(), "another config's checkpoint is not taken up");
+        assert!(!a2.start(true, "k", 2).unwrap(), "nor is the first config's after the second started");
+        a2.finish(&"summary").unwrap();
+        assert!(a2.is_done());
+        assert!(!a2.start(true, "k", 2).unwrap(), "a finished run is trained again from the start (--force)");
+        assert!(!a2.is_done(), "and is no longer marked finished while it trains");
+        a2.finish(&"summary").unwrap();
+        assert!(a3.start(true, "k", 3).unwrap(), "a finished run continues when only its length grew");
         std::fs::remove_dir_all(&run_dir).unwrap();
     }
 }

@@ -54,7 +54,8 @@ pub fn teacher_stage(cfg: &PipelineConfig, run_dir: &Path, resume: bool, force: 
     let bar =
         crate::pipeline::progress_bar(t.ppo.updates, "teacher {bar:30} {pos}/{len} updates [{elapsed} < {eta}] {msg}");
     let mut last_eval = String::new();
-    let resume = stage.start(resume)?;
+    let key = cfg.stage_hash_without(StageDeps::TEACHER, |c| c.teacher.ppo.updates = 0)?;
+    let resume = stage.start(resume, &key, t.ppo.updates)?;
     let policy = teacher_train::train(&model, t, &stage.dir, resume, &mut |row| {
         let s = &row.stats;
         if let Some(e) = row.eval {
