@@ -13,6 +13,7 @@ mod dataset_cmd;
 mod events_cmd;
 mod experiment_cmd;
 mod export_cmd;
+mod heldout;
 mod log_cmd;
 mod offline_cmd;
 mod online_cmd;

@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use evpilot_hil::fc_config::FcSettings;
 use evpilot_learn::dagger::DaggerConfig;
 use evpilot_learn::dataset::DatasetConfig;
+use evpilot_learn::eval::EvalConfig;
 use evpilot_learn::offline::OfflineConfig;
 use evpilot_learn::online::OnlineConfig;
 use evpilot_learn::real::RealConfig;
@@ -51,6 +52,9 @@ pub struct PipelineConfig {
     /// The simulated flight controllers of the SIL loops.
     #[serde(default)]
     pub fc: FcSettings,
+    /// The run report's evaluations beyond the paper's test forests.
+    #[serde(default)]
+    pub eval: EvalConfig,
 }
 
 impl PipelineConfig {
@@ -70,6 +74,7 @@ impl PipelineConfig {
         cfg.online.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.dagger.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.fc.validate().with_context(|| format!("validating config {}", path.display()))?;
+        cfg.eval.validate().with_context(|| format!("validating config {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -145,6 +150,8 @@ impl StageDeps {
     pub const REFERENCE_MSP: Self = Self { inherits: Some(&Self::REFERENCE), sections: &["fc"] };
     /// The exported blob and its float student in the SIL loop.
     pub const SIL: Self = Self { inherits: Some(&Self::EXPORT), sections: &["fc"] };
+    /// The report's evaluation settings (combined with a policy's own inputs by the held-out stage).
+    pub const EVAL: Self = Self { inherits: None, sections: &["eval"] };
 
     /// Every dotted section path, own and inherited.
     pub fn paths(&self) -> Vec<&'static str> {

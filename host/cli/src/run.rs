@@ -12,10 +12,13 @@
 //! `dagger`, the baselines with online rendering; and `export`, the approx-IL student quantised into
 //! the fixed-point blob (and float ONNX), checked against the float network on held-out episodes; and
 //! `sil`, that blob flown on the test forests in the in-process software-in-the-loop harness (events
-//! rendered online, MSP bytes to the simulated flight controller), beside its float student.
+//! rendered online, MSP bytes to the simulated flight controller), beside its float student. Then
+//! `heldout/<stage>` flies the teacher, the scripted controller and the four students again on the
+//! config's held-out forests (`crate::heldout`), where 95 % intervals are narrow enough to rank them;
+//! the report gives Approx IL's differences to BC, BC+DAgger and the teacher with their intervals.
 
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -23,12 +26,15 @@ use evpilot_hil::closed_loop::fly_msp;
 use evpilot_hil::link::LinkFaults;
 use evpilot_learn::LearnError;
 use evpilot_learn::eval::{self, EvalCase, EvalReport};
+use evpilot_learn::offline::OfflineFiles;
+use evpilot_learn::online::OnlineFiles;
 use evpilot_sim::controller::HoverAndGo;
 use evpilot_sim::testset::{self, TEST_DENSITIES_PER_M2};
 use evpilot_sim::{EnvModel, Policy, Scenario};
 
 use crate::dagger_cmd::DaggerStart;
 use crate::export_cmd::ExportReport;
+use crate::heldout::{HeldoutMethod, HeldoutPolicy, HeldoutResult, heldout_stage};
 use crate::offline_cmd::OfflineSummary;
 use crate::online_cmd::{OnlineSummary, OnlineTraining};
 use crate::pipeline::{PipelineConfig, Stage, StageDeps, write_atomic};
@@ -53,23 +59,22 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     write_atomic(&run_dir.join("config.resolved.toml"), cfg.resolved_toml()?.as_bytes())?;
     tracing::info!(run = %run_dir.display(), hash, "main job");
 
-    teacher_stage(&cfg, &run_dir, true, force)?;
+    let teacher_path = teacher_stage(&cfg, &run_dir, true, force)?;
     let teacher_eval = run_dir.join("teacher").join("eval").join("eval.json");
     let mut methods =
         vec![Method { stage: "teacher", plots: "teacher/eval", report: read_report(&teacher_eval)?, wall_s: 0.0 }];
     for c in [Reference::Direct, Reference::MspLoop] {
         methods.push(reference_stage(&cfg, &run_dir, force, c)?);
     }
-    let teacher_path = run_dir.join("teacher").join("teacher.safetensors");
     let (dataset_dir, dataset_s) = crate::dataset_cmd::dataset_stage(&cfg, &run_dir, &teacher_path)?;
     let dataset = evpilot_learn::dataset::Dataset::open(&dataset_dir)?;
     let use_real = cfg.offline.use_real;
-    let (_, offline) = crate::offline_cmd::offline_stage(&cfg, &run_dir, use_real, true, force)?;
+    let (offline_dir, offline) = crate::offline_cmd::offline_stage(&cfg, &run_dir, use_real, true, force)?;
     let plots = if use_real { "offline/eval" } else { "offline-no-real/eval" };
     methods.push(Method { stage: "offline", plots, report: offline.eval.clone(), wall_s: offline.eval_wall_s });
     let align = cfg.online.offline_align;
     let variant = crate::online_cmd::Variant::of(&cfg);
-    let (_, online) = crate::online_cmd::online_stage(&cfg, &run_dir, variant, true, force)?;
+    let (online_dir, online) = crate::online_cmd::online_stage(&cfg, &run_dir, variant, true, force)?;
     let plots = if align { "online/eval" } else { "online-no-align/eval" };
     methods.push(Method {
         stage: "online",
@@ -78,8 +83,10 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
         wall_s: online.training.eval_wall_s,
     });
     let mut baselines = Vec::new();
+    let mut baseline_dirs = Vec::new();
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
-        let (_, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?;
+        let (dir, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?;
+        baseline_dirs.push((from, dir));
         methods.push(Method {
             stage: from.stage(),
             plots: from.stage(),
@@ -88,6 +95,9 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
         });
         baselines.push((from, s));
     }
+    let dirs =
+        PolicyDirs { teacher: &teacher_path, offline: &offline_dir, online: &online_dir, baselines: &baseline_dirs };
+    let heldout = heldout_stage(&cfg, &run_dir, &heldout_methods(&methods, &dirs), force)?;
     let export = crate::export_cmd::export_stage(&cfg, &run_dir, force)?;
     let sil = crate::sil_cmd::sil_stage(&cfg, &run_dir, force)?;
     methods.push(Method { stage: "sil-blob", plots: "sil/fixed", report: sil.fixed.clone(), wall_s: sil.fixed_wall_s });
@@ -100,7 +110,14 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     let teacher_wall = std::fs::read_to_string(run_dir.join("teacher").join("log.csv"))
         .ok()
         .and_then(|log| log.lines().last().and_then(|l| l.split(',').nth(18)).and_then(|w| w.parse::<f64>().ok()));
-    let stages = Stages { offline: &offline, online: &online, baselines: &baselines, export: &export, sil: &sil };
+    let stages = Stages {
+        offline: &offline,
+        online: &online,
+        baselines: &baselines,
+        export: &export,
+        sil: &sil,
+        heldout: &heldout,
+    };
     let report = report(&cfg, &hash, &methods, teacher_wall, (&dataset, dataset_s), &stages);
     let report_path = run_dir.join("report.md");
     write_atomic(&report_path, report.as_bytes())?;
@@ -205,24 +222,9 @@ fn report(
         "In brackets, the success rate's 95 % Wilson interval: with 10 forests per δ, methods whose \
          intervals overlap are not told apart by this table.\n"
     );
-    let _ = writeln!(
-        r,
-        "| Method | Success δ=0.04 (95 % interval) | Mean vel. δ=0.04 [m/s] | Success δ=0.05 (95 % interval) \
-         | Mean vel. δ=0.05 [m/s] | Flight out of the camera's view |"
-    );
-    let _ = writeln!(r, "|---|---|---|---|---|---|");
-    for m in methods {
-        let mut row = format!("| {} ", m.report.policy);
-        for d in TEST_DENSITIES_PER_M2 {
-            match m.report.at(d) {
-                Some(s) => {
-                    let _ = write!(row, "| {} | {:.2} ", s.success_text(), s.mean_velocity_mps);
-                }
-                None => row.push_str("| – | – "),
-            }
-        }
-        let _ = writeln!(r, "{row}| {} |", eval::percent(m.report.flight_out_of_view()));
-    }
+    summary_table(&mut r, methods.iter().map(|m| &m.report));
+    let find = |stage: &str| methods.iter().find(|m| m.stage == stage).map(|m| &m.report);
+    comparisons(&mut r, &find);
     for m in methods {
         let dir = m.plots;
         let _ =
@@ -236,6 +238,7 @@ fn report(
             );
         }
     }
+    heldout_section(&mut r, stages.heldout);
     let _ = writeln!(r, "\n## Training-time breakdown\n\n| Stage | Wall time [s] |\n|---|---|");
     if let Some(t) = teacher_train_s {
         let _ = writeln!(r, "| teacher (PPO training, from `teacher/log.csv`; curve: `teacher/curve.svg`) | {t:.1} |");
@@ -247,6 +250,12 @@ fn report(
             ""
         };
         let _ = writeln!(r, "| {} (evaluation{rendering}) | {:.2} |", m.stage, m.wall_s);
+    }
+    for h in stages.heldout {
+        let runs = h.report.runs.len();
+        let rendering = if h.stage == "teacher" || h.stage == "sim-eval" { "" } else { ", events rendered online" };
+        let _ =
+            writeln!(r, "| heldout/{} (evaluation on {runs} held-out forests{rendering}) | {:.2} |", h.stage, h.wall_s);
     }
     let (ds, ds_s) = dataset;
     let _ = writeln!(r, "| dataset (teacher rollouts + event rendering) | {ds_s:.1} |");
@@ -350,6 +359,72 @@ fn report(
     r
 }
 
+/// The summary table of `reports`: success with its 95 % interval and mean velocity per test density,
+/// and the share of fast flight out of the camera's view.
+fn summary_table<'a>(r: &mut String, reports: impl Iterator<Item = &'a EvalReport>) {
+    let _ = writeln!(
+        r,
+        "| Method | Success δ=0.04 (95 % interval) | Mean vel. δ=0.04 [m/s] | Success δ=0.05 (95 % interval) \
+         | Mean vel. δ=0.05 [m/s] | Flight out of the camera's view |"
+    );
+    let _ = writeln!(r, "|---|---|---|---|---|---|");
+    for report in reports {
+        let mut row = format!("| {} ", report.policy);
+        for d in TEST_DENSITIES_PER_M2 {
+            match report.at(d) {
+                Some(s) => {
+                    let _ = write!(row, "| {} | {:.2} ", s.success_text(), s.mean_velocity_mps);
+                }
+                None => row.push_str("| – | – "),
+            }
+        }
+        let _ = writeln!(r, "{row}| {} |", eval::percent(report.flight_out_of_view()));
+    }
+}
+
+/// The paper's comparisons of Approx IL (Table 1: against BC, BC+DAgger and the teacher) as success
+/// differences with Newcombe's 95 % interval, per test density; nothing without the approx-IL row.
+fn comparisons<'a>(r: &mut String, find: &dyn Fn(&str) -> Option<&'a EvalReport>) {
+    let Some(approx) = find("online") else { return };
+    let _ = writeln!(
+        r,
+        "\nApprox IL's success minus the others' (in brackets Newcombe's 95 % interval for a difference of \
+         two rates, conservative here since both fly the same forests):\n\n\
+         | Approx IL minus | δ=0.04 | δ=0.05 |\n|---|---|---|"
+    );
+    for (stage, name) in [("offline", "BC"), ("bc-dagger", "BC+DAgger"), ("teacher", "PPO state teacher")] {
+        let Some(other) = find(stage) else { continue };
+        let mut row = format!("| {name} ");
+        for d in TEST_DENSITIES_PER_M2 {
+            match (approx.at(d), other.at(d)) {
+                (Some(a), Some(o)) => {
+                    let (lo, hi) = eval::difference_interval_95((a.successes(), a.runs), (o.successes(), o.runs));
+                    let _ = write!(row, "| {:+.2} ({lo:+.2} to {hi:+.2}) ", a.success_rate - o.success_rate);
+                }
+                _ => row.push_str("| – "),
+            }
+        }
+        let _ = writeln!(r, "{row}|");
+    }
+}
+
+/// The held-out forests' section: their summary table and comparisons (nothing without them).
+fn heldout_section(r: &mut String, heldout: &[HeldoutResult]) {
+    let Some(first) = heldout.first() else { return };
+    let per_density = first.report.per_density.first().map_or(0, |s| s.runs);
+    let _ = writeln!(
+        r,
+        "\n## Held-out forests ({per_density} per δ)\n\n\
+         The same policies, start, command and success rule on {per_density} more forests per δ (seeds from {}, \
+         disjoint from the test forests and from the forests the teacher's checkpoints were chosen on; \
+         `heldout/<stage>/eval.md` lists every run).\n",
+        eval::HELDOUT_SEED_BASE
+    );
+    summary_table(r, heldout.iter().map(|h| &h.report));
+    let find = |stage: &str| heldout.iter().find(|h| h.stage == stage).map(|h| &h.report);
+    comparisons(r, &find);
+}
+
 /// Summaries of the event stages for the report.
 struct Stages<'a> {
     offline: &'a OfflineSummary,
@@ -357,4 +432,39 @@ struct Stages<'a> {
     baselines: &'a [(DaggerStart, OnlineTraining)],
     export: &'a ExportReport,
     sil: &'a SilSummary,
+    heldout: &'a [HeldoutResult],
+}
+
+/// Where the main job's trained policies are.
+struct PolicyDirs<'a> {
+    teacher: &'a Path,
+    offline: &'a Path,
+    online: &'a Path,
+    baselines: &'a [(DaggerStart, PathBuf)],
+}
+
+/// The policies the held-out stage flies, labelled as on the test forests.
+fn heldout_methods(methods: &[Method], dirs: &PolicyDirs<'_>) -> Vec<HeldoutMethod> {
+    let label =
+        |stage: &str| methods.iter().find(|m| m.stage == stage).map_or(String::new(), |m| m.report.policy.clone());
+    let method = |stage: &'static str, deps: StageDeps, policy: HeldoutPolicy| HeldoutMethod {
+        stage,
+        label: label(stage),
+        deps,
+        policy,
+    };
+    let mut out = vec![
+        method("teacher", StageDeps::TEACHER, HeldoutPolicy::Teacher(dirs.teacher.to_path_buf())),
+        method("sim-eval", StageDeps::REFERENCE, HeldoutPolicy::Scripted),
+        method("offline", StageDeps::OFFLINE, HeldoutPolicy::Student(OfflineFiles::in_dir(dirs.offline).student)),
+        method("online", StageDeps::ONLINE, HeldoutPolicy::Student(OnlineFiles::in_dir(dirs.online).student)),
+    ];
+    for (from, dir) in dirs.baselines {
+        out.push(method(
+            from.stage(),
+            StageDeps::DAGGER,
+            HeldoutPolicy::Student(evpilot_learn::dagger::student_path(dir)),
+        ));
+    }
+    out
 }

@@ -230,6 +230,8 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     table.insert("online".into(), online.into());
     let dagger: toml::Table = toml::from_str("batch_sequences = 2\nbptt_steps = 2\nburn_in_steps = 1\n").unwrap();
     table.insert("dagger".into(), dagger.into());
+    let eval: toml::Table = toml::from_str("heldout_forests_per_density = 1\n").unwrap();
+    table.insert("eval".into(), eval.into());
     let path = dir.join(format!("tiny{updates}.toml"));
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     path
@@ -257,6 +259,14 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
         assert!(d.join("runs/tiny/offline").join(f).exists(), "offline/{f}");
     }
     assert!(d.join("runs/tiny/real/manifest.json").exists(), "the stand-in real-world set");
+    assert!(report.contains("## Held-out forests (1 per δ)"), "{report}");
+    let heldout = report.split("## Held-out forests").nth(1).unwrap();
+    for row in ["| PPO state teacher |", "| BC event student (offline) |", "| DAgger (online rendering) |"] {
+        assert!(heldout.contains(row), "held-out {row}: {heldout}");
+    }
+    assert_eq!(report.matches("| Approx IL minus |").count(), 2, "comparisons on the test and held-out forests");
+    assert_eq!(heldout.matches("| BC+DAgger | ").count(), 1, "{heldout}");
+    assert!(d.join("runs/tiny/heldout/online/eval.json").exists() && d.join("runs/tiny/heldout/online/.done").exists());
     assert!(report.contains("## Fixed-point export"), "{report}");
     for f in ["model.evb", "model.onnx", "summary.json"] {
         assert!(d.join("runs/tiny/export").join(f).exists(), "export/{f}");
@@ -274,7 +284,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 10);
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 16, "10 stages, 6 held-out");
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
     // The exported blob through the Betaflight SITL protocol, our simulated FC on the other end.
     let sitl = evpilot(&["sil", "--config", cfg.to_str().unwrap(), "--runs-dir", "runs", "--fc", "sitl-sim"], &d);

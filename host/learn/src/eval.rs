@@ -59,6 +59,44 @@ pub fn validation_cases(per_density: usize) -> Vec<EvalCase> {
     custom_cases(&seeds, &testset::TEST_DENSITIES_PER_M2)
 }
 
+/// The `[eval]` section: the run report's evaluations beyond the paper's 20 test forests.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Held-out forests per test density ([`heldout_cases`]) on which the main job flies every policy
+    /// again (0: none). Ten per density give 95 % intervals about ±0.25 wide; forty about ±0.15.
+    pub heldout_forests_per_density: usize,
+}
+
+impl EvalConfig {
+    /// Most held-out forests per density accepted.
+    pub const MAX_HELDOUT_FORESTS: usize = 100_000;
+
+    /// Checks ranges; errors name the field.
+    pub fn validate(&self) -> Result<(), LearnError> {
+        let n = self.heldout_forests_per_density;
+        if n > Self::MAX_HELDOUT_FORESTS {
+            return Err(LearnError::Hyper {
+                field: "eval.heldout_forests_per_density",
+                value: n.to_string(),
+                allowed: "≤ 100000",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Base seed of the held-out forests of the run report, disjoint from the test forests and from the
+/// validation forests the teacher's checkpoints are chosen on.
+pub const HELDOUT_SEED_BASE: u64 = 30_000_000;
+
+/// `per_density` held-out forests per test density (same start and command as the test set, seeds
+/// from [`HELDOUT_SEED_BASE`]).
+pub fn heldout_cases(per_density: usize) -> Vec<EvalCase> {
+    let seeds: Vec<u64> = (0..per_density as u64).map(|i| HELDOUT_SEED_BASE + i).collect();
+    custom_cases(&seeds, &testset::TEST_DENSITIES_PER_M2)
+}
+
 /// Every combination of `densities` × `seeds`, in that order.
 pub fn custom_cases(seeds: &[u64], densities: &[f64]) -> Vec<EvalCase> {
     densities
@@ -305,10 +343,27 @@ pub fn wilson_interval_95(successes: usize, runs: usize) -> (f64, f64) {
     (low, high)
 }
 
+/// A 95 % interval `(low, high)` for the difference `a − b` of two success rates, each given as
+/// `(successes, runs)`: Newcombe's hybrid score interval (method 10 of Newcombe 1998), built from the
+/// two rates' Wilson intervals. It treats the samples as independent, so for two methods flown on
+/// the same forests it is conservative (wider than a paired interval).
+pub fn difference_interval_95(a: (usize, usize), b: (usize, usize)) -> (f64, f64) {
+    let rate = |(s, n): (usize, usize)| if n == 0 { 0.0 } else { s as f64 / n as f64 };
+    let (pa, pb) = (rate(a), rate(b));
+    let ((la, ua), (lb, ub)) = (wilson_interval_95(a.0, a.1), wilson_interval_95(b.0, b.1));
+    let d = pa - pb;
+    (d - (pa - la).hypot(ub - pb), d + (ua - pa).hypot(pb - lb))
+}
+
 impl DensitySummary {
+    /// The number of successful runs.
+    pub fn successes(&self) -> usize {
+        (self.success_rate * self.runs as f64).round() as usize
+    }
+
     /// The success rate's 95 % Wilson interval ([`wilson_interval_95`]).
     pub fn success_interval_95(&self) -> (f64, f64) {
-        wilson_interval_95((self.success_rate * self.runs as f64).round() as usize, self.runs)
+        wilson_interval_95(self.successes(), self.runs)
     }
 
     /// The success rate with its 95 % interval, e.g. `0.40 (0.17–0.69)`.
@@ -448,7 +503,39 @@ mod tests {
             flight_out_of_view: None,
         };
         assert_eq!(s.success_text(), "0.40 (0.17–0.69)");
+        assert_eq!(s.successes(), 4);
         assert_eq!(wilson_interval_95(0, 0), (0.0, 1.0));
+    }
+
+    #[test]
+    fn heldout_forests_are_disjoint_from_the_test_and_validation_forests() {
+        let held = heldout_cases(40);
+        assert_eq!(held.len(), 80);
+        assert!(held.iter().all(|h| testset::TEST_DENSITIES_PER_M2.contains(&h.density_per_m2)));
+        for other in paper_cases().iter().chain(&validation_cases(1000)) {
+            assert!(held.iter().all(|h| h.seed != other.seed), "seed {} reused", other.seed);
+        }
+        assert!(EvalConfig { heldout_forests_per_density: EvalConfig::MAX_HELDOUT_FORESTS }.validate().is_ok());
+        let bad = EvalConfig { heldout_forests_per_density: EvalConfig::MAX_HELDOUT_FORESTS + 1 }.validate();
+        assert!(bad.unwrap_err().to_string().contains("eval.heldout_forests_per_density"));
+    }
+
+    #[test]
+    fn the_difference_interval_is_newcombes_hybrid_score() {
+        // Newcombe (1998), Statistics in Medicine 17:873, Table II, method 10, to the 4 decimals
+        // printed there: examples (a), (b) and (e).
+        for (a, b, lo, hi) in [
+            ((56, 70), (48, 80), 0.0524, 0.3339),
+            ((9, 10), (3, 10), 0.1705, 0.8090),
+            ((0, 10), (0, 20), -0.1611, 0.2775),
+        ] {
+            let (l, h) = difference_interval_95(a, b);
+            assert!((l - lo).abs() < 5e-5 && (h - hi).abs() < 5e-5, "{a:?} − {b:?}: ({l:.5}, {h:.5})");
+            let (l2, h2) = difference_interval_95(b, a);
+            assert!((l2 + h).abs() < 1e-12 && (h2 + l).abs() < 1e-12, "antisymmetric in a ↔ b");
+        }
+        let (l, h) = difference_interval_95((4, 10), (4, 10));
+        assert!(l < 0.0 && h > 0.0 && (l + h).abs() < 1e-12, "equal rates: symmetric about 0");
     }
 
     #[test]
