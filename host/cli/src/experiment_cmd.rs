@@ -4,8 +4,10 @@
 //! of every student), the trainable parts of the decoder (Table 2), the state-input levels (Table 3
 //! and the table without state: offline and online training again for each level, sharing the base
 //! run's teacher, dataset and real-world set through hard links) — and the training-time figure
-//! (preprocess vs policy stage per method). Output: `runs/<name>/experiment/report.md` and
-//! `training-time.svg`/`.png`; every number comes from this run's stages, which are skipped when done.
+//! (preprocess vs policy stage per method). Every table also gives the success of its policies on the
+//! config's held-out forests (`crate::heldout`), where the 95 % intervals are narrow enough to tell
+//! the rows apart. Output: `runs/<name>/experiment/report.md` and `training-time.svg`/`.png`; every
+//! number comes from this run's stages, which are skipped when done.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -13,17 +15,18 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::Dataset;
 use evpilot_learn::eval::EvalReport;
-use evpilot_learn::offline::{self, HoldoutMetrics};
-use evpilot_learn::online::Trainable;
+use evpilot_learn::offline::{self, HoldoutMetrics, OfflineFiles};
+use evpilot_learn::online::{OnlineFiles, Trainable};
 use evpilot_learn::sequences::EventSequences;
 use evpilot_learn::student::StateInputs;
 use evpilot_learn::student_model::Student;
 use evpilot_sim::testset::TEST_DENSITIES_PER_M2;
 
 use crate::dagger_cmd::DaggerStart;
+use crate::heldout::{self, HeldoutMethod, HeldoutPolicy, HeldoutResult, heldout_stage};
 use crate::offline_cmd::offline_stage;
 use crate::online_cmd::{Variant, online_stage};
-use crate::pipeline::{PipelineConfig, write_atomic};
+use crate::pipeline::{PipelineConfig, StageDeps, write_atomic};
 
 /// Which experiment.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -81,6 +84,23 @@ fn cells(r: &EvalReport, d: f64) -> String {
     r.at(d).map_or("| – | – ".into(), |s| format!("| {} | {:.2} ", s.success_text(), s.mean_velocity_mps))
 }
 
+/// Success on the held-out forests at δ = `d` with its 95 % interval, as a table cell (`–` when the
+/// config flies none).
+fn heldout_cell(r: Option<&EvalReport>, d: f64) -> String {
+    r.and_then(|r| r.at(d)).map_or("| – ".into(), |s| format!("| {} ", s.success_text()))
+}
+
+/// The held-out evaluation of the student that the stage in `dir` trained (`file` inside it): its
+/// stage name is the directory's.
+fn student_method(dir: &Path, file: PathBuf, label: &str, deps: StageDeps) -> HeldoutMethod {
+    HeldoutMethod { stage: stage_of(dir), label: label.to_owned(), deps, policy: HeldoutPolicy::Student(file) }
+}
+
+/// The stage name (directory name) of `dir`.
+fn stage_of(dir: &Path) -> String {
+    dir.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+}
+
 /// Mean distance flown (progress along the command) over every test forest, m.
 fn mean_distance_m(r: &EvalReport) -> f64 {
     r.runs.iter().map(|x| x.progress_m).sum::<f64>() / r.runs.len().max(1) as f64
@@ -103,18 +123,45 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     // Table 1 and everything it rests on.
     crate::run::main_job(&config, &args.runs_dir, force)?;
     let teacher = EvalReport::read(&run_dir.join("teacher").join("eval").join("eval.json"))?;
-    let (_, bc) = offline_stage(&cfg, &run_dir, cfg.offline.use_real, true, force)?;
+    let (bc_dir, bc) = offline_stage(&cfg, &run_dir, cfg.offline.use_real, true, force)?;
     let base = Variant::of(&cfg);
     let (online_dir, approx) = online_stage(&cfg, &run_dir, base, true, force)?;
     let mut baselines = Vec::new();
+    let mut held_methods = vec![
+        HeldoutMethod {
+            stage: "teacher".into(),
+            label: teacher.policy.clone(),
+            deps: StageDeps::TEACHER,
+            policy: HeldoutPolicy::Teacher(run_dir.join("teacher").join("teacher.safetensors")),
+        },
+        student_method(&bc_dir, OfflineFiles::in_dir(&bc_dir).student, &bc.eval.policy, StageDeps::OFFLINE),
+        student_method(
+            &online_dir,
+            OnlineFiles::in_dir(&online_dir).student,
+            &approx.training.eval.policy,
+            StageDeps::ONLINE,
+        ),
+    ];
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
-        baselines.push((from, crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?.1));
+        let (dir, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?;
+        held_methods.push(student_method(
+            &dir,
+            evpilot_learn::dagger::student_path(&dir),
+            &s.eval.policy,
+            StageDeps::DAGGER,
+        ));
+        baselines.push((from, s, stage_of(&dir)));
     }
 
     // Table 4: without real-world data, without the offline alignment; held-out metrics for each.
-    let (_, bc_no_real) = offline_stage(&cfg, &run_dir, !cfg.offline.use_real, true, force)?;
+    let (bc_no_real_dir, bc_no_real) = offline_stage(&cfg, &run_dir, !cfg.offline.use_real, true, force)?;
     let no_align = Variant { align: !base.align, ..base };
     let (no_align_dir, approx_no_align) = online_stage(&cfg, &run_dir, no_align, true, force)?;
+    let bc_no_real_file = OfflineFiles::in_dir(&bc_no_real_dir).student;
+    held_methods.push(student_method(&bc_no_real_dir, bc_no_real_file, &bc_no_real.eval.policy, StageDeps::OFFLINE));
+    let no_align_file = OnlineFiles::in_dir(&no_align_dir).student;
+    let no_align_label = &approx_no_align.training.eval.policy;
+    held_methods.push(student_method(&no_align_dir, no_align_file, no_align_label, StageDeps::ONLINE));
     let ds = Dataset::open(&run_dir.join("dataset"))?;
     let (_, hold_idx) = offline::split(ds.manifest.shards.len(), cfg.offline.holdout_fraction);
     let hold = EventSequences::from_dataset(&ds, &hold_idx, true)?;
@@ -125,8 +172,12 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     // Table 2: the trained part of the decoder.
     let mut trainable = Vec::new();
     for part in [Trainable::Biases, Trainable::LastLayer, Trainable::Decoder, Trainable::VectorFusion] {
-        let (_, s) = online_stage(&cfg, &run_dir, Variant { trainable: part, ..base }, true, force)?;
-        trainable.push((part, s.training.eval));
+        let (dir, s) = online_stage(&cfg, &run_dir, Variant { trainable: part, ..base }, true, force)?;
+        if held_methods.iter().all(|m| m.stage != stage_of(&dir)) {
+            let label = &s.training.eval.policy;
+            held_methods.push(student_method(&dir, OnlineFiles::in_dir(&dir).student, label, StageDeps::ONLINE));
+        }
+        trainable.push((part, s.training.eval, stage_of(&dir)));
     }
 
     // Table 3 and the table without state: each level trained offline and online again.
@@ -143,10 +194,18 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             }
         }
         write_atomic(&dir.join("config.resolved.toml"), v.resolved_toml()?.as_bytes())?;
-        let (_, off) = offline_stage(&v, &dir, v.offline.use_real, true, force)?;
-        let (_, on) = online_stage(&v, &dir, base, true, force)?;
-        levels.push((state, label, off, on));
+        let (off_dir, off) = offline_stage(&v, &dir, v.offline.use_real, true, force)?;
+        let (on_dir, on) = online_stage(&v, &dir, base, true, force)?;
+        let level_methods = [
+            student_method(&off_dir, OfflineFiles::in_dir(&off_dir).student, &off.eval.policy, StageDeps::OFFLINE),
+            student_method(&on_dir, OnlineFiles::in_dir(&on_dir).student, &on.training.eval.policy, StageDeps::ONLINE),
+        ];
+        let held = heldout_stage(&v, &dir, &level_methods, force)?;
+        let [off_held, on_held] = [&off_dir, &on_dir].map(|d| heldout::find(&held, &stage_of(d)).cloned());
+        levels.push(Level { state, label, off, on, off_held, on_held });
     }
+    let held: Vec<HeldoutResult> = heldout_stage(&cfg, &run_dir, &held_methods, force)?;
+    let held_of = |dir: &Path| heldout::find(&held, &stage_of(dir));
 
     let out = run_dir.join("experiment");
     std::fs::create_dir_all(&out)?;
@@ -155,86 +214,124 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         r,
         "# evpilot experiment `paper`, run `{}`\n\nConfig hash `{}`, seed {}; the paper's 20 test forests (10 per δ, \
          fixed seeds); every number from this run's stages (`{}`). Success rates come with their 95 % Wilson \
-         interval in brackets where a table has room: with 10 forests per δ it spans about ±0.25.\n",
+         interval in brackets where a table has room: with 10 forests per δ it spans about ±0.25. The \
+         held-out columns fly the same policies on {} forests per δ (seeds from {}; `heldout/<stage>/` in \
+         each run directory), where the interval is narrower.\n",
         cfg.name,
         cfg.hash()?,
         cfg.seed,
-        run_dir.display()
+        run_dir.display(),
+        cfg.eval.heldout_forests_per_density,
+        evpilot_learn::eval::HELDOUT_SEED_BASE
     );
     let [d1, d2] = TEST_DENSITIES_PER_M2;
     let _ = writeln!(
         r,
-        "## Table 1: simulation results\n\n| Method | Training input | Success δ={d1} | Mean vel. [m/s] | Success δ={d2} | Mean vel. [m/s] |\n|---|---|---|---|---|---|"
+        "## Table 1: simulation results\n\n| Method | Training input | Success δ={d1} | Mean vel. [m/s] | Success δ={d2} | Mean vel. [m/s] \
+         | Held-out success δ={d1} | Held-out success δ={d2} |\n|---|---|---|---|---|---|---|---|"
     );
-    let dagger = |f: DaggerStart| baselines.iter().find(|(b, _)| *b == f).map(|(_, s)| &s.eval);
-    let rows: [(&str, &str, Option<&EvalReport>); 5] = [
-        ("BC", "Off. event", Some(&bc.eval)),
+    let dagger =
+        |f: DaggerStart| baselines.iter().find(|(b, ..)| *b == f).map(|(_, s, stage)| (&s.eval, stage.as_str()));
+    let rows: [Table1Row<'_>; 5] = [
+        ("BC", "Off. event", Some((&bc.eval, &stage_of(&bc_dir)))),
         ("DAgger", "On. event", dagger(DaggerStart::Scratch)),
         ("BC+DAgger", "Off. event + on. event", dagger(DaggerStart::Offline)),
-        ("Approx IL", "Off. event + on. state", Some(&approx.training.eval)),
-        ("State teacher", "On. state + dist. map", Some(&teacher)),
+        ("Approx IL", "Off. event + on. state", Some((&approx.training.eval, &stage_of(&online_dir)))),
+        ("State teacher", "On. state + dist. map", Some((&teacher, "teacher"))),
     ];
-    for (name, input, rep) in rows {
-        if let Some(rep) = rep {
-            let _ = writeln!(r, "| {name} | {input} {}{}|", cells(rep, d1), cells(rep, d2));
+    for (name, input, row) in rows {
+        if let Some((rep, stage)) = row {
+            let h = heldout::find(&held, stage);
+            let _ = writeln!(
+                r,
+                "| {name} | {input} {}{}{}{}|",
+                cells(rep, d1),
+                cells(rep, d2),
+                heldout_cell(h, d1),
+                heldout_cell(h, d2)
+            );
         }
     }
-    if let Some((_, _, off, on)) = levels.iter().find(|l| l.0 == StateInputs::None) {
+    if let Some(l) = levels.iter().find(|l| l.state == StateInputs::None) {
         let _ = writeln!(
             r,
-            "\n## Without quadrotor state\n\n| Method | Success δ={d1} | Mean vel. [m/s] |\n|---|---|---|\n| BC {}|\n| Approx IL {}|",
-            cells(&off.eval, d1),
-            cells(&on.training.eval, d1)
+            "\n## Without quadrotor state\n\n| Method | Success δ={d1} | Mean vel. [m/s] | Held-out success δ={d1} |\n\
+             |---|---|---|---|\n| BC {}{}|\n| Approx IL {}{}|",
+            cells(&l.off.eval, d1),
+            heldout_cell(l.off_held.as_ref(), d1),
+            cells(&l.on.training.eval, d1),
+            heldout_cell(l.on_held.as_ref(), d1)
         );
     }
     let _ = writeln!(
         r,
-        "\n## Table 2: trainable decoder parameters (approx IL)\n\n| Trained | Mean distance [m] | Mean vel. [m/s] | Success δ={d1} | Success δ={d2} |\n|---|---|---|---|---|"
+        "\n## Table 2: trainable decoder parameters (approx IL)\n\n| Trained | Mean distance [m] | Mean vel. [m/s] | Success δ={d1} | Success δ={d2} \
+         | Held-out success δ={d1} | Held-out success δ={d2} |\n|---|---|---|---|---|---|---|"
     );
-    for (part, rep) in &trainable {
+    for (part, rep, stage) in &trainable {
         let vel = rep.runs.iter().map(|x| x.mean_speed_mps).sum::<f64>() / rep.runs.len().max(1) as f64;
         let success = |d| rep.at(d).map_or(f64::NAN, |s| s.success_rate);
+        let h = heldout::find(&held, stage);
         let _ = writeln!(
             r,
-            "| {part:?} | {:.1} | {vel:.2} | {:.2} | {:.2} |",
+            "| {part:?} | {:.1} | {vel:.2} | {:.2} | {:.2} {}{}|",
             mean_distance_m(rep),
             success(d1),
-            success(d2)
+            success(d2),
+            heldout_cell(h, d1),
+            heldout_cell(h, d2)
         );
     }
     let _ = writeln!(
         r,
-        "\n## Table 3: state information (approx IL)\n\n| State inputs | Success δ={d1} | Mean vel. [m/s] | Success δ={d2} | Mean vel. [m/s] |\n|---|---|---|---|---|"
+        "\n## Table 3: state information (approx IL)\n\n| State inputs | Success δ={d1} | Mean vel. [m/s] | Success δ={d2} | Mean vel. [m/s] \
+         | Held-out success δ={d1} | Held-out success δ={d2} |\n|---|---|---|---|---|---|---|"
     );
-    for (_, label, _, on) in &levels {
-        let _ = writeln!(r, "| {label} {}{}|", cells(&on.training.eval, d1), cells(&on.training.eval, d2));
+    for l in &levels {
+        let (rep, h) = (&l.on.training.eval, l.on_held.as_ref());
+        let _ = writeln!(
+            r,
+            "| {} {}{}{}{}|",
+            l.label,
+            cells(rep, d1),
+            cells(rep, d2),
+            heldout_cell(h, d1),
+            heldout_cell(h, d2)
+        );
     }
+    let h = held_of(&online_dir);
     let _ = writeln!(
         r,
-        "| with state ({:?}) {}{}|",
+        "| with state ({:?}) {}{}{}{}|",
         cfg.student.state,
         cells(&approx.training.eval, d1),
-        cells(&approx.training.eval, d2)
+        cells(&approx.training.eval, d2),
+        heldout_cell(h, d1),
+        heldout_cell(h, d2)
     );
     let _ = writeln!(
         r,
-        "\n## Table 4: alignment ablation (held-out shards: {} rows)\n\n| Method | Success δ={d1} | Action MSE event–teacher | Action MSE approx.–teacher | Feature L1 event–approx. |\n|---|---|---|---|---|",
+        "\n## Table 4: alignment ablation (held-out shards: {} rows)\n\n| Method | Success δ={d1} | Held-out success δ={d1} \
+         | Action MSE event–teacher | Action MSE approx.–teacher | Feature L1 event–approx. |\n|---|---|---|---|---|---|",
         bc.holdout.rows
     );
     let real_label = |use_real: bool| if use_real { "BC" } else { "BC w/o real-world data" };
     let align_label = |align: bool| if align { "Approx IL" } else { "Approx IL w/o offline alignment" };
-    let t4: [(String, &EvalReport, &HoldoutMetrics); 4] = [
-        (real_label(!cfg.offline.use_real).into(), &bc_no_real.eval, &bc_no_real.holdout),
-        (real_label(cfg.offline.use_real).into(), &bc.eval, &bc.holdout),
-        (align_label(no_align.align).into(), &approx_no_align.training.eval, &no_align_hold),
-        (align_label(base.align).into(), &approx.training.eval, &approx_hold),
+    let t4: [(String, &EvalReport, &Path, &HoldoutMetrics); 4] = [
+        (real_label(!cfg.offline.use_real).into(), &bc_no_real.eval, &bc_no_real_dir, &bc_no_real.holdout),
+        (real_label(cfg.offline.use_real).into(), &bc.eval, &bc_dir, &bc.holdout),
+        (align_label(no_align.align).into(), &approx_no_align.training.eval, &no_align_dir, &no_align_hold),
+        (align_label(base.align).into(), &approx.training.eval, &online_dir, &approx_hold),
     ];
-    for (name, rep, h) in &t4 {
+    for (name, rep, dir, h) in &t4 {
         let success = rep.at(d1).map_or(f64::NAN, |s| s.success_rate);
         let _ = writeln!(
             r,
-            "| {name} | {success:.2} | {:.4} | {:.4} | {:.4} |",
-            h.event_action_mse, h.approx_action_mse, h.feature_l1
+            "| {name} | {success:.2} {}| {:.4} | {:.4} | {:.4} |",
+            heldout_cell(held_of(dir), d1),
+            h.event_action_mse,
+            h.approx_action_mse,
+            h.feature_l1
         );
     }
 
@@ -269,6 +366,20 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     Ok(())
 }
 
-fn dagger_wall(baselines: &[(DaggerStart, crate::online_cmd::OnlineTraining)], from: DaggerStart) -> f64 {
-    baselines.iter().find(|(b, _)| *b == from).map_or(0.0, |(_, s)| s.train_wall_s)
+fn dagger_wall(baselines: &[(DaggerStart, crate::online_cmd::OnlineTraining, String)], from: DaggerStart) -> f64 {
+    baselines.iter().find(|(b, ..)| *b == from).map_or(0.0, |(_, s, _)| s.train_wall_s)
+}
+
+/// A Table 1 row: method, training input, and its test-forest report with the stage name of its
+/// held-out evaluation (none when the stage was not run).
+type Table1Row<'a> = (&'a str, &'a str, Option<(&'a EvalReport, &'a str)>);
+
+/// One state level of Table 3: its offline and online summaries and held-out evaluations.
+struct Level {
+    state: StateInputs,
+    label: &'static str,
+    off: crate::offline_cmd::OfflineSummary,
+    on: crate::online_cmd::OnlineSummary,
+    off_held: Option<EvalReport>,
+    on_held: Option<EvalReport>,
 }

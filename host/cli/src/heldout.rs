@@ -36,7 +36,7 @@ pub enum HeldoutPolicy {
 #[derive(Clone, Debug)]
 pub struct HeldoutMethod {
     /// Directory under `heldout/`: the name of the stage that made the policy.
-    pub stage: &'static str,
+    pub stage: String,
     /// Row label of the report.
     pub label: String,
     /// The config sections the policy depends on (its stage's).
@@ -49,7 +49,7 @@ pub struct HeldoutMethod {
 #[derive(Clone, Debug)]
 pub struct HeldoutResult {
     /// The method's stage name ([`HeldoutMethod::stage`]).
-    pub stage: &'static str,
+    pub stage: String,
     /// Its report.
     pub report: EvalReport,
     /// Wall time of the evaluation, s.
@@ -80,7 +80,7 @@ pub fn heldout_stage(
             if stage.is_done() && !force {
                 tracing::info!("stage heldout/{}: output exists for config {hash}, skipped", m.stage);
                 let report = EvalReport::read(&json).context("reading an earlier held-out evaluation")?;
-                return Ok(HeldoutResult { stage: m.stage, report, wall_s: stage.wall_s() });
+                return Ok(HeldoutResult { stage: m.stage.clone(), report, wall_s: stage.wall_s() });
             }
             let bar = progress_bar(
                 cases.len(),
@@ -94,9 +94,14 @@ pub fn heldout_stage(
             report.write(&stage.dir)?;
             stage.write_wall_s(wall_s)?;
             stage.mark_done()?;
-            Ok(HeldoutResult { stage: m.stage, report, wall_s })
+            Ok(HeldoutResult { stage: m.stage.clone(), report, wall_s })
         })
         .collect()
+}
+
+/// The report of the method of stage `stage` among `results`, if it was flown.
+pub fn find<'a>(results: &'a [HeldoutResult], stage: &str) -> Option<&'a EvalReport> {
+    results.iter().find(|h| h.stage == stage).map(|h| &h.report)
 }
 
 fn fly(model: &EnvModel, m: &HeldoutMethod, cases: &[EvalCase], on_done: &(dyn Fn() + Sync)) -> Result<EvalReport> {

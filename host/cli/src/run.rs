@@ -421,8 +421,7 @@ fn heldout_section(r: &mut String, heldout: &[HeldoutResult]) {
         eval::HELDOUT_SEED_BASE
     );
     summary_table(r, heldout.iter().map(|h| &h.report));
-    let find = |stage: &str| heldout.iter().find(|h| h.stage == stage).map(|h| &h.report);
-    comparisons(r, &find);
+    comparisons(r, &|stage| crate::heldout::find(heldout, stage));
 }
 
 /// Summaries of the event stages for the report.
@@ -447,8 +446,8 @@ struct PolicyDirs<'a> {
 fn heldout_methods(methods: &[Method], dirs: &PolicyDirs<'_>) -> Vec<HeldoutMethod> {
     let label =
         |stage: &str| methods.iter().find(|m| m.stage == stage).map_or(String::new(), |m| m.report.policy.clone());
-    let method = |stage: &'static str, deps: StageDeps, policy: HeldoutPolicy| HeldoutMethod {
-        stage,
+    let method = |stage: &str, deps: StageDeps, policy: HeldoutPolicy| HeldoutMethod {
+        stage: stage.to_owned(),
         label: label(stage),
         deps,
         policy,

@@ -349,6 +349,11 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
             && d.join("runs/tiny/experiment/training-time.png").exists()
     );
     assert!(d.join("runs/tiny-state-none/offline/student.safetensors").exists());
+    assert_eq!(paper.matches("| Held-out success δ=0.04 |").count(), 5, "Tables 1-4 and without state: {paper}");
+    for stage in ["teacher", "offline", "offline-no-real", "online", "online-no-align", "online-biases", "dagger"] {
+        assert!(d.join("runs/tiny/heldout").join(stage).join("eval.json").exists(), "heldout/{stage}");
+    }
+    assert!(d.join("runs/tiny-state-none/heldout/online/eval.json").exists());
     let again = exp();
     assert!(again.status.success());
     assert_eq!(
