@@ -173,6 +173,9 @@ pub struct TaskConfig {
     pub end_on_success: bool,
     /// Commanded speed on the paper's test forests, m/s.
     pub eval_speed_mps: f64,
+    /// Time over which the commanded velocity ramps up linearly from zero at the start of every
+    /// episode (training and evaluation), s; 0: the full command from the first step.
+    pub command_ramp_s: f64,
 }
 
 impl Default for TaskConfig {
@@ -186,6 +189,7 @@ impl Default for TaskConfig {
             success_distance_m: 40.0,
             end_on_success: true,
             eval_speed_mps: 5.0,
+            command_ramp_s: 0.0,
         }
     }
 }
@@ -321,6 +325,7 @@ impl SimConfig {
         }
         in_range("sim.task.success_distance_m", t.success_distance_m, 0.1, w.size_m[0])?;
         in_range("sim.task.eval_speed_mps", t.eval_speed_mps, 0.1, 30.0)?;
+        in_range("sim.task.command_ramp_s", t.command_ramp_s, 0.0, 60.0)?;
 
         let r = &self.reward;
         for (field, v) in [

@@ -246,7 +246,17 @@ impl EnvModel {
 
     /// Writes the observation of `quad` in the episode `st` into `out` (layout in [`crate::observation`]).
     pub fn write_observation(&self, quad: &QuadState<f64>, st: &EnvState, out: &mut [f32]) {
-        observation::write(quad, st.scenario.command_world_mps, st.prev_action, &st.distance_map_m, out);
+        observation::write(quad, self.command_now_world_mps(st), st.prev_action, &st.distance_map_m, out);
+    }
+
+    /// The commanded velocity of the control step after the `st.stats.steps` done, m/s, world: the
+    /// scenario's command, scaled by `t / command_ramp_s` while the ramp lasts, with `t` the time at
+    /// the end of that step (so that the first step already has a command to head for).
+    pub fn command_now_world_mps(&self, st: &EnvState) -> [f64; 3] {
+        let c = st.scenario.command_world_mps;
+        let ramp_s = self.cfg.task.command_ramp_s;
+        let t_s = f64::from(st.stats.steps + 1) * self.quad.control_dt_s;
+        if ramp_s > 0.0 && t_s < ramp_s { c.map(|v| v * (t_s / ramp_s)) } else { c }
     }
 
     /// Everything after the dynamics of a step: termination, distance map, reward, statistics, and the
@@ -286,7 +296,7 @@ impl EnvModel {
             &c.reward,
             &RewardInput {
                 vel_world_mps: [v.x, v.y, v.z],
-                command_world_mps: st.scenario.command_world_mps,
+                command_world_mps: self.command_now_world_mps(st),
                 heading_xy,
                 action,
                 prev_action: st.prev_action,
@@ -527,5 +537,34 @@ mod tests {
             assert_eq!(s.command_world_mps[2], 0.0);
             assert_eq!(s.start_pos_world_m, m.start_position());
         }
+    }
+
+    #[test]
+    fn the_command_ramps_up_linearly_over_command_ramp_s_then_holds() {
+        let mut cfg = SimConfig::default();
+        cfg.task.command_ramp_s = 1.0;
+        let m = EnvModel::new(cfg).unwrap();
+        let mut env = Env::new(m.clone(), empty(&m, [10.0, 50.0, 2.0], Vec::new()));
+        let hover = m.hover_action();
+        // The observation's command (body frame; level and heading +x at the start) after k steps of
+        // 20 ms: 5 m/s × min(1, (k + 1) · 0.02 s / 1 s), the command of the next step.
+        let cmd_x = |env: &Env| env.observation()[crate::observation::CMD_BODY];
+        assert!((cmd_x(&env) - 0.1).abs() < 1e-6, "2 % of the command at the first step: {}", cmd_x(&env));
+        for k in 1..=60_u32 {
+            let reward = env.step(hover).unwrap().terms;
+            let expected = 5.0 * (f64::from(k + 1) * 0.02).min(1.0);
+            assert!((f64::from(cmd_x(&env)) - expected).abs() < 0.02, "step {k}: {} vs {expected}", cmd_x(&env));
+            assert!(reward.total().is_finite());
+        }
+        let full = env.model.command_now_world_mps(&env.state);
+        assert_eq!(full, [5.0, 0.0, 0.0], "the scenario's command once the ramp is over");
+        // The reward tracks the ramped command: a hover's first step scores differently against
+        // 0.1 m/s than against the full 5 m/s.
+        let unramped = Env::new(model(), empty(&model(), [10.0, 50.0, 2.0], Vec::new())).step(hover).unwrap().terms;
+        let ramped = Env::new(m.clone(), empty(&m, [10.0, 50.0, 2.0], Vec::new())).step(hover).unwrap().terms;
+        assert_ne!(ramped, unramped);
+        let mut bad = SimConfig::default();
+        bad.task.command_ramp_s = -1.0;
+        assert!(EnvModel::new(bad).unwrap_err().to_string().contains("sim.task.command_ramp_s"));
     }
 }
