@@ -23,7 +23,7 @@ use evpilot_learn::student_model::Student;
 use evpilot_sim::testset::TEST_DENSITIES_PER_M2;
 
 use crate::dagger_cmd::DaggerStart;
-use crate::heldout::{self, HeldoutMethod, HeldoutPolicy, HeldoutResult, heldout_stage};
+use crate::heldout::{self, HeldoutMethod, HeldoutPolicy, heldout_stage};
 use crate::offline_cmd::offline_stage;
 use crate::online_cmd::{Variant, online_stage};
 use crate::pipeline::{PipelineConfig, StageDeps, write_atomic};
@@ -121,37 +121,18 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let run_dir = args.runs_dir.join(&cfg.name);
 
     // Table 1 and everything it rests on.
-    crate::run::main_job(&config, &args.runs_dir, force)?;
+    let mut held = crate::run::main_job(&config, &args.runs_dir, force)?;
     let teacher = EvalReport::read(&run_dir.join("teacher").join("eval").join("eval.json"))?;
     let (bc_dir, bc) = offline_stage(&cfg, &run_dir, cfg.offline.use_real, true, force)?;
     let base = Variant::of(&cfg);
     let (online_dir, approx) = online_stage(&cfg, &run_dir, base, true, force)?;
     let mut baselines = Vec::new();
-    let mut held_methods = vec![
-        HeldoutMethod {
-            stage: "teacher".into(),
-            label: teacher.policy.clone(),
-            deps: StageDeps::TEACHER,
-            policy: HeldoutPolicy::Teacher(run_dir.join("teacher").join("teacher.safetensors")),
-        },
-        student_method(&bc_dir, OfflineFiles::in_dir(&bc_dir).student, &bc.eval.policy, StageDeps::OFFLINE),
-        student_method(
-            &online_dir,
-            OnlineFiles::in_dir(&online_dir).student,
-            &approx.training.eval.policy,
-            StageDeps::ONLINE,
-        ),
-    ];
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
         let (dir, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?;
-        held_methods.push(student_method(
-            &dir,
-            evpilot_learn::dagger::student_path(&dir),
-            &s.eval.policy,
-            StageDeps::DAGGER,
-        ));
         baselines.push((from, s, stage_of(&dir)));
     }
+    // The ablation students on the held-out forests, besides the main job's (`held`).
+    let mut held_methods = Vec::new();
 
     // Table 4: without real-world data, without the offline alignment; held-out metrics for each.
     let (bc_no_real_dir, bc_no_real) = offline_stage(&cfg, &run_dir, !cfg.offline.use_real, true, force)?;
@@ -173,7 +154,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let mut trainable = Vec::new();
     for part in [Trainable::Biases, Trainable::LastLayer, Trainable::Decoder, Trainable::VectorFusion] {
         let (dir, s) = online_stage(&cfg, &run_dir, Variant { trainable: part, ..base }, true, force)?;
-        if held_methods.iter().all(|m| m.stage != stage_of(&dir)) {
+        if heldout::find(&held, &stage_of(&dir)).is_none() && held_methods.iter().all(|m| m.stage != stage_of(&dir)) {
             let label = &s.training.eval.policy;
             held_methods.push(student_method(&dir, OnlineFiles::in_dir(&dir).student, label, StageDeps::ONLINE));
         }
@@ -204,7 +185,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         let [off_held, on_held] = [&off_dir, &on_dir].map(|d| heldout::find(&held, &stage_of(d)).cloned());
         levels.push(Level { state, label, off, on, off_held, on_held });
     }
-    let held: Vec<HeldoutResult> = heldout_stage(&cfg, &run_dir, &held_methods, force)?;
+    held.extend(heldout_stage(&cfg, &run_dir, &held_methods, force)?);
     let held_of = |dir: &Path| heldout::find(&held, &stage_of(dir));
 
     let out = run_dir.join("experiment");

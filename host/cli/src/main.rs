@@ -131,7 +131,7 @@ fn run(cli: Cli) -> Result<()> {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match cli.command {
-        Command::Run { config, runs_dir, force } => run::main_job(&config, &runs_dir, force),
+        Command::Run { config, runs_dir, force } => run::main_job(&config, &runs_dir, force).map(|_| ()),
         Command::Sim(args) => sim::run(&args),
         Command::Teacher(args) => teacher_cmd::run(&args),
         Command::Dataset(args) => dataset_cmd::run(&args),

@@ -50,8 +50,9 @@ struct Method {
     wall_s: f64,
 }
 
-/// Runs the main job for `config_path`.
-pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> {
+/// Runs the main job for `config_path`; returns its policies' held-out evaluations (for the
+/// experiment's tables).
+pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<Vec<HeldoutResult>> {
     let cfg = PipelineConfig::load(config_path)?;
     let hash = cfg.hash()?;
     let run_dir = runs_dir.join(&cfg.name);
@@ -123,7 +124,7 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<()> 
     write_atomic(&report_path, report.as_bytes())?;
     println!("{report}");
     println!("wrote {}", report_path.display());
-    Ok(())
+    Ok(heldout)
 }
 
 fn read_report(path: &Path) -> Result<EvalReport> {
