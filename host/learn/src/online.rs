@@ -128,17 +128,6 @@ pub struct OnlineConfig {
     pub buffer_capacity: usize,
     /// Adaptive sampling.
     pub sampling: Sampling,
-    /// Scale of the event encoder's error added to the online rows' features in the update (0: none,
-    /// the paper's update): online row `i` is trained on F̂_S(o) + `residual_scale` · (h_S − F̂_S)(o′)
-    /// of alignment row `i mod align_batch`, so that A learns for features with the errors the event
-    /// student's will have. Needs `offline_align`.
-    #[serde(skip_serializing_if = "is_zero")]
-    pub residual_scale: f64,
-}
-
-/// Whether a default-zero field is unset (then left out of the stage hash, which older runs keep).
-fn is_zero(x: &f64) -> bool {
-    *x == 0.0
 }
 
 impl Default for OnlineConfig {
@@ -157,7 +146,6 @@ impl Default for OnlineConfig {
             align_batch: 512,
             buffer_capacity: 500_000,
             sampling: Sampling::default(),
-            residual_scale: 0.0,
         }
     }
 }
@@ -188,12 +176,6 @@ impl OnlineConfig {
         }
         if !(self.max_grad_norm.is_finite() && self.max_grad_norm > 0.0) {
             return bad("online.max_grad_norm", self.max_grad_norm.to_string(), "> 0");
-        }
-        if !(self.residual_scale.is_finite() && self.residual_scale >= 0.0) {
-            return bad("online.residual_scale", self.residual_scale.to_string(), "≥ 0");
-        }
-        if self.residual_scale > 0.0 && !self.offline_align {
-            return bad("online.residual_scale", self.residual_scale.to_string(), "0 without offline_align");
         }
         Ok(())
     }
@@ -353,8 +335,7 @@ fn tensor(data: Vec<f32>, dim: usize) -> Tensor {
 }
 
 /// One update's losses on a batch drawn with `rng`: the online loss MSE(A(F̂_S(o), o), a_T) on
-/// `batch_size` buffer rows (F̂_S frozen; plus the scaled residuals of `residual_scale`) and, with
-/// `align`, the alignment loss on `align_batch`
+/// `batch_size` buffer rows (F̂_S frozen) and, with `align`, the alignment loss on `align_batch`
 /// offline rows, MSE(A(h_S, o), a_T) + MSE(A(F̂_S(o), o), a_T) + L1(F̂_S(o), h_S). A runs once over
 /// all three sets of rows (online, offline with h_S, offline with F̂_S), and F̂_S once per set of
 /// observations: fewer, larger LibTorch calls than one per term.
@@ -379,16 +360,10 @@ fn losses(
     let a_off = tensor(pick(&set.action, 4, &rows), 4);
     let h_s = tensor(pick(&set.h_s, d, &rows), d);
     let h_off = nets.approx.forward(&o_off);
-    let (n, m) = (cfg.batch_size as i64, cfg.align_batch as i64);
-    let h_online = if cfg.residual_scale > 0.0 {
-        let pair = Tensor::from_slice(&(0..n).map(|i| i % m).collect::<Vec<i64>>());
-        &h_approx + (&h_s - &h_off).detach().index_select(0, &pair) * cfg.residual_scale
-    } else {
-        h_approx
-    };
     let actions =
-        nets.decoder.forward(&Tensor::cat(&[&h_online, &h_s, &h_off], 0), &Tensor::cat(&[&o, &o_off, &o_off], 0));
+        nets.decoder.forward(&Tensor::cat(&[&h_approx, &h_s, &h_off], 0), &Tensor::cat(&[&o, &o_off, &o_off], 0));
     let sq = (actions - Tensor::cat(&[&a_t, &a_off, &a_off], 0)).square();
+    let (n, m) = (cfg.batch_size as i64, cfg.align_batch as i64);
     let online = sq.narrow(0, 0, n).mean(Kind::Float);
     // The two offline terms have `m` rows each: their mean over the `2m` rows, doubled, is their sum.
     let align = sq.narrow(0, n, 2 * m).mean(Kind::Float) * 2.0 + (&h_off - &h_s).abs().mean(Kind::Float);
@@ -788,48 +763,6 @@ mod tests {
         let got = [online.double_value(&[]), alone.double_value(&[]), align.unwrap().double_value(&[])];
         assert!(close(got[0], want_online) && close(got[1], want_online), "{got:?} vs {want_online}");
         assert!(close(got[2], want_align), "{got:?} vs {want_align}");
-        std::fs::remove_dir_all(dir).unwrap();
-    }
-
-    #[test]
-    fn the_residual_adds_each_paired_offline_rows_feature_error_to_the_online_features() {
-        let dir = tmp("residual");
-        let (model, _, offline, set) = setup(&dir);
-        let student = Student::from_checkpoint(&Checkpoint::load(&offline).unwrap(), &offline, Device::Cpu).unwrap();
-        let obs_dim = model.obs_dim();
-        let mut buffer = Buffer { obs_dim, capacity: 1000, ..Default::default() };
-        for (row, a) in set.obs.chunks_exact(obs_dim).zip(set.action.chunks_exact(4)) {
-            buffer.push(row, &[a[1], a[0], a[3], a[2]]);
-        }
-        let cfg = OnlineConfig {
-            batch_size: 24,
-            align_batch: 10,
-            residual_scale: 0.5,
-            ..tiny(1, Trainable::VectorFusion, true)
-        };
-        let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let (online, _) = losses(&student, &buffer, Some(&set), &cfg, &mut rng.clone());
-
-        // Reference, row by row: online row i gets 0.5 · (h_S − F̂_S) of alignment row i mod 10.
-        let nets = &student.nets;
-        let online_rows: Vec<usize> = (0..24).map(|_| rng.random_range(0..buffer.rows())).collect();
-        let align_rows: Vec<usize> = (0..10).map(|_| rng.random_range(0..set.rows())).collect();
-        let d = set.h_s.len() / set.rows();
-        let mut want = 0.0;
-        for (i, &r) in online_rows.iter().enumerate() {
-            let j = align_rows[i % 10];
-            let o = student.obs_tensor(pick(&buffer.obs, obs_dim, &[r]));
-            let o_j = student.obs_tensor(pick(&set.obs, obs_dim, &[j]));
-            let h = nets.approx.forward(&o) + (tensor(pick(&set.h_s, d, &[j]), d) - nets.approx.forward(&o_j)) * 0.5;
-            let a = nets.decoder.forward(&h, &o) - tensor(pick(&buffer.action, 4, &[r]), 4);
-            want += a.square().sum(Kind::Float).double_value(&[]) / (24.0 * 4.0);
-        }
-        let got = online.double_value(&[]);
-        assert!((got - want).abs() <= 1e-5 * want && want > 0.0, "{got} vs {want}");
-        // Off by default, and refused without the alignment set it is drawn from.
-        assert_eq!(OnlineConfig::default().residual_scale, 0.0);
-        let err = OnlineConfig { offline_align: false, ..cfg }.validate().unwrap_err().to_string();
-        assert!(err.contains("online.residual_scale"), "{err}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 
