@@ -1,7 +1,7 @@
 //! The offline event dataset (`evpilot dataset`, the paper's "render once" step).
 //!
 //! The teacher flies `n_envs` environments for `steps_per_env` control steps each, with small Gaussian
-//! perturbations of its actions; the event camera (`evpilot_sim::events::camera_rig`) renders every
+//! perturbations of its actions ([`crate::action_noise`]); the event camera (`evpilot_sim::events::camera_rig`) renders every
 //! step. Row `t` of an episode holds what a student sees and learns at time `t`: the event stack of the
 //! control window that ended at `t` (zeros at an episode's first step), the teacher observation, the
 //! teacher's clean action (the label), the perturbed action that was flown, the gravity-aligned
@@ -23,10 +23,10 @@ use evpilot_sim::{Env, EnvModel, Scenario};
 use npyz::WriterBuilder;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::action_noise::ActionNoise;
 use crate::checkpoint::write_atomic;
 use crate::error::LearnError;
 use crate::teacher::TeacherPolicy;
@@ -44,13 +44,16 @@ pub struct DatasetConfig {
     pub steps_per_env: usize,
     /// Steps per shard.
     pub shard_steps: usize,
-    /// Standard deviation of the Gaussian perturbation of the teacher's normalised actions.
+    /// Stationary standard deviation of the Gaussian perturbation of the teacher's normalised actions.
     pub action_noise_std: f64,
+    /// Correlation time of that perturbation, s (0: independent draws every step; see
+    /// [`crate::action_noise`]).
+    pub action_noise_tau_s: f64,
 }
 
 impl Default for DatasetConfig {
     fn default() -> Self {
-        Self { n_envs: 25, steps_per_env: 40_000, shard_steps: 500, action_noise_std: 0.05 }
+        Self { n_envs: 25, steps_per_env: 40_000, shard_steps: 500, action_noise_std: 0.05, action_noise_tau_s: 0.0 }
     }
 }
 
@@ -69,6 +72,9 @@ impl DatasetConfig {
         }
         if !(self.action_noise_std.is_finite() && self.action_noise_std >= 0.0) {
             return bad("dataset.action_noise_std", self.action_noise_std.to_string(), "≥ 0");
+        }
+        if !(self.action_noise_tau_s.is_finite() && self.action_noise_tau_s >= 0.0) {
+            return bad("dataset.action_noise_tau_s", self.action_noise_tau_s.to_string(), "≥ 0");
         }
         Ok(())
     }
@@ -467,17 +473,13 @@ fn fly_shard(
     let stack_len = shapes.events_hwc.iter().product::<usize>();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream((env as u64) << 32 | chunk as u64);
-    let noise = Normal::new(0.0, cfg.action_noise_std.max(f64::MIN_POSITIVE)).map_err(|_| LearnError::Hyper {
-        field: "dataset.action_noise_std",
-        value: cfg.action_noise_std.to_string(),
-        allowed: "≥ 0",
-    })?;
+    let dt = model.quad.control_dt_s;
+    let mut noise = ActionNoise::new(cfg.action_noise_std, cfg.action_noise_tau_s, dt)?;
     let mut teacher = teacher.clone();
     let mut shard = Shard::default();
     let mut counts = vec![0u16; stack_len];
     let mut band_map = vec![0.0f32; shapes.band_map_len];
     let mut substeps = Vec::new();
-    let dt = model.quad.control_dt_s;
     let (mut episode, mut t) = (0u32, 0u32);
     let start = |rng: &mut ChaCha8Rng| -> Result<(Env, EventCamera), LearnError> {
         let scenario = Scenario::sample_training(model, rng);
@@ -493,11 +495,7 @@ fn fly_shard(
     for _ in 0..steps {
         let obs = sim.observation();
         let clean = teacher.action(obs);
-        let applied: [f32; 4] = if cfg.action_noise_std > 0.0 {
-            core::array::from_fn(|k| (clean[k] + noise.sample(&mut rng) as f32).clamp(-1.0, 1.0))
-        } else {
-            clean
-        };
+        let applied = if cfg.action_noise_std > 0.0 { noise.perturb(clean, &mut rng) } else { clean };
         shard.events.extend_from_slice(&counts);
         shard.obs.extend_from_slice(obs);
         shard.action.extend_from_slice(&clean);
@@ -510,6 +508,7 @@ fn fly_shard(
         substeps.clear();
         let out = sim.step_recording(applied, &mut substeps)?;
         if out.done.is_some() {
+            noise.reset();
             (sim, cam) = start(&mut rng)?;
             counts.fill(0);
             cam.band_map(&mut band_map)?;
@@ -539,7 +538,17 @@ pub(crate) mod tests {
         let model = EnvModel::new(sim).unwrap();
         let cfg = PpoConfig { hidden: vec![8], n_envs: 1, rollout_steps: 1, minibatches: 1, ..Default::default() };
         let teacher = Ppo::new(cfg, model.obs_dim(), &model.hover_action()).unwrap().policy().unwrap();
-        (model, teacher, DatasetConfig { n_envs: 2, steps_per_env: 7, shard_steps: 3, action_noise_std: 0.05 })
+        (
+            model,
+            teacher,
+            DatasetConfig {
+                n_envs: 2,
+                steps_per_env: 7,
+                shard_steps: 3,
+                action_noise_std: 0.05,
+                action_noise_tau_s: 0.0,
+            },
+        )
     }
 
     /// A fresh temporary directory for test `name`.

@@ -5,6 +5,7 @@
 //! library crate that links LibTorch (through tch); weights leave it as safetensors so that nothing
 //! downstream needs LibTorch. It never renders inside the online phase.
 
+pub mod action_noise;
 pub mod adam;
 pub mod checkpoint;
 pub mod curve;

@@ -706,7 +706,13 @@ mod tests {
     fn dataset(name: &str) -> Dataset {
         let (model, teacher, _) = tiny();
         let dir = tmp(name);
-        let cfg = DatasetConfig { n_envs: 2, steps_per_env: 40, shard_steps: 20, action_noise_std: 0.05 };
+        let cfg = DatasetConfig {
+            n_envs: 2,
+            steps_per_env: 40,
+            shard_steps: 20,
+            action_noise_std: 0.05,
+            action_noise_tau_s: 0.0,
+        };
         generate(&model, &teacher, &cfg, Default::default(), 3, "h", &dir, &|_| ()).unwrap();
         Dataset::open(&dir).unwrap()
     }

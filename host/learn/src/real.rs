@@ -34,7 +34,13 @@ pub struct SyntheticReal {
 impl Default for SyntheticReal {
     fn default() -> Self {
         Self {
-            dataset: DatasetConfig { n_envs: 4, steps_per_env: 2000, shard_steps: 500, action_noise_std: 0.15 },
+            dataset: DatasetConfig {
+                n_envs: 4,
+                steps_per_env: 2000,
+                shard_steps: 500,
+                action_noise_std: 0.15,
+                action_noise_tau_s: 0.0,
+            },
             tilt_up_deg: 10.0,
             contrast: 0.3,
             mismatch_sigma: 0.03,
