@@ -10,16 +10,17 @@
 //! control rate, filtered by the rotors and the rate controller, hardly imitates.
 
 use rand::Rng;
-use rand_distr::{Distribution, Normal};
+use rand_distr::{Distribution, StandardNormal};
 
 use crate::error::LearnError;
 
 /// The perturbation process of one environment (see the module docs).
 #[derive(Clone, Debug)]
 pub struct ActionNoise {
-    normal: Normal<f64>,
+    /// `ρ`.
     keep: f64,
-    innovation: f64,
+    /// `√(1 − ρ²)·σ`.
+    innovation_std: f64,
     state: [f64; 4],
 }
 
@@ -31,10 +32,11 @@ impl ActionNoise {
         if !(tau_s.is_finite() && tau_s >= 0.0) {
             return Err(bad("dataset.action_noise_tau_s", tau_s));
         }
-        let normal =
-            Normal::new(0.0, std).ok().filter(|_| std >= 0.0).ok_or_else(|| bad("dataset.action_noise_std", std))?;
+        if !(std.is_finite() && std >= 0.0) {
+            return Err(bad("dataset.action_noise_std", std));
+        }
         let keep = if tau_s > 0.0 { (-dt_s / tau_s).exp() } else { 0.0 };
-        Ok(Self { normal, keep, innovation: (1.0 - keep * keep).sqrt(), state: [0.0; 4] })
+        Ok(Self { keep, innovation_std: (1.0 - keep * keep).sqrt() * std, state: [0.0; 4] })
     }
 
     /// Restarts the process at 0 (a new episode).
@@ -45,7 +47,8 @@ impl ActionNoise {
     /// Advances the process by one control period and returns `clean` plus it, clamped to [-1, 1].
     pub fn perturb(&mut self, clean: [f32; 4], rng: &mut impl Rng) -> [f32; 4] {
         core::array::from_fn(|k| {
-            self.state[k] = self.keep * self.state[k] + self.innovation * self.normal.sample(rng);
+            let epsilon: f64 = StandardNormal.sample(rng);
+            self.state[k] = self.keep * self.state[k] + self.innovation_std * epsilon;
             (clean[k] + self.state[k] as f32).clamp(-1.0, 1.0)
         })
     }
@@ -56,6 +59,7 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+    use rand_distr::Normal;
 
     /// Sample mean, variance and lag-`lag` autocorrelation of one dimension over `n` steps.
     fn moments(noise: &mut ActionNoise, n: usize, lag: usize) -> (f64, f64, f64) {
