@@ -17,6 +17,7 @@ use std::io::{Read, Write};
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use evpilot_core::ActionScaling;
@@ -219,9 +220,26 @@ fn state_datagram(t_us: u64, quad: &QuadState<f64>) -> [u8; evpilot_core::wire::
     .encode()
 }
 
-fn free_port() -> Result<u16, HilError> {
-    let s = UdpSocket::bind("127.0.0.1:0").map_err(io("finding a free UDP port"))?;
-    Ok(s.local_addr().map_err(io("finding a free UDP port"))?.port())
+/// The ports [`free_udp_port`] hands out: below the ephemeral ranges of Linux (from 32768), the BSDs
+/// and Windows (from 49152), from which the kernel draws a socket bound to port 0.
+pub const HANDED_OUT_PORTS: std::ops::Range<u16> = 20_000..32_000;
+
+/// A UDP port on 127.0.0.1, free when probed, for a socket another process binds later. Drawn from
+/// [`HANDED_OUT_PORTS`], so no socket bound to port 0 meanwhile (the harness's own, a parallel
+/// flight's) can take it, and never the same twice in one process; processes start apart (by pid).
+pub fn free_udp_port() -> Result<u16, HilError> {
+    static NEXT: AtomicU32 = AtomicU32::new(0);
+    let span = u32::from(HANDED_OUT_PORTS.end - HANDED_OUT_PORTS.start);
+    // Fibonacci hashing spreads neighbouring pids over the range.
+    let offset = std::process::id().wrapping_mul(2_654_435_761) % span;
+    for _ in 0..span {
+        let k = (offset + NEXT.fetch_add(1, Ordering::Relaxed)) % span;
+        let port = HANDED_OUT_PORTS.start + k as u16;
+        if UdpSocket::bind(("127.0.0.1", port)).is_ok() {
+            return Ok(port);
+        }
+    }
+    Err(HilError::Process(format!("no free UDP port in {HANDED_OUT_PORTS:?}")))
 }
 
 /// The companion process; killed when dropped.
@@ -383,7 +401,7 @@ pub fn fly_process(
     let (master, slave) = TTYPort::pair().map_err(|e| HilError::Process(format!("opening a PTY pair: {e}")))?;
     let pty = slave.name().ok_or_else(|| HilError::Process("the PTY has no name".into()))?;
     drop(slave);
-    let ports = (free_port()?, free_port()?);
+    let ports = (free_udp_port()?, free_udp_port()?);
     let cfg_path = setup.work_dir.join("companion.toml");
     std::fs::write(&cfg_path, companion_config(model, &fc_cfg, setup.protocol, &setup.state_inputs, ports, &pty))
         .map_err(io("writing companion.toml"))?;
@@ -611,6 +629,26 @@ pub fn companion_beside_exe() -> Option<PathBuf> {
 mod tests {
     use super::*;
     use evpilot_core::event_stack::EventStack;
+
+    #[test]
+    fn handed_out_ports_are_free_distinct_and_outside_the_kernels_ephemeral_range() {
+        let ports: Vec<u16> = (0..64).map(|_| free_udp_port().unwrap()).collect();
+        let mut distinct = ports.clone();
+        distinct.sort_unstable();
+        distinct.dedup();
+        assert_eq!(distinct.len(), ports.len(), "{ports:?}");
+        assert!(ports.iter().all(|p| HANDED_OUT_PORTS.contains(p)));
+        // Each is bindable at once (no other socket holds it).
+        let sockets: Vec<_> = ports.iter().map(|&p| UdpSocket::bind(("127.0.0.1", p)).unwrap()).collect();
+        // And port 0 draws from the kernel's own range, which the handed-out ports stay below.
+        let drawn = UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        assert!(drawn >= HANDED_OUT_PORTS.end, "kernel drew {drawn}");
+        if let Ok(range) = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range") {
+            let low: u16 = range.split_whitespace().next().unwrap().parse().unwrap();
+            assert!(HANDED_OUT_PORTS.end <= low, "ephemeral ports from {low}");
+        }
+        drop(sockets);
+    }
 
     #[test]
     fn stacks_survive_the_trip_through_events() {

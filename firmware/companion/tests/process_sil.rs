@@ -21,7 +21,7 @@ use evpilot_hil::fc_config::FcSettings;
 use evpilot_hil::link::LinkFaults;
 use evpilot_hil::mav_fc::MavFcMode;
 use evpilot_hil::process::{
-    EventDelay, FcProtocol, ProcessFaults, ProcessRun, ProcessSetup, companion_config, fly_process,
+    EventDelay, FcProtocol, ProcessFaults, ProcessRun, ProcessSetup, companion_config, fly_process, free_udp_port,
 };
 use evpilot_sim::forest::Forest;
 use evpilot_sim::observation::{CMD_BODY, HEIGHT, OMEGA_BODY, PREV_ACTION};
@@ -290,8 +290,7 @@ fn a_first_tick_without_a_state_waits_for_its_repeat() {
     let model = golden_model();
     let dir = std::env::temp_dir().join(format!("evpilot-process-nostate-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let free_port = || UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let ports = (free_port(), free_port());
+    let ports = (free_udp_port().unwrap(), free_udp_port().unwrap());
     let (fc, _) = FcSettings::default().msp(&model);
     let cfg = companion_config(&model, &fc, FcProtocol::Msp, "full", ports, "/nonexistent/fc");
     std::fs::write(dir.join("companion.toml"), cfg).unwrap();

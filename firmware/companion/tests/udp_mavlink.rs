@@ -103,10 +103,6 @@ fn flight_controller(sock: UdpSocket, companion: String, done: Arc<AtomicBool>) 
     got
 }
 
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 #[test]
 fn the_companion_flies_mavlink_over_udp_and_levels_when_the_link_is_lost() {
     let dir: PathBuf = std::env::temp_dir().join(format!("evpilot-companion-mav-{}", std::process::id()));
@@ -117,7 +113,7 @@ fn the_companion_flies_mavlink_over_udp_and_levels_when_the_link_is_lost() {
     aedat4::write(&dir.join("noise.aedat4"), 48, 36, &events, 10_000).unwrap();
     let fc_sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let fc_addr = fc_sock.local_addr().unwrap().to_string();
-    let companion_addr = format!("127.0.0.1:{}", free_port());
+    let companion_addr = format!("127.0.0.1:{}", evpilot_hil::process::free_udp_port().unwrap());
     let cfg = format!(
         r#"
 [platform]
