@@ -23,7 +23,9 @@ use serde::{Deserialize, Serialize};
 pub struct PipelineConfig {
     /// Run name: outputs go to `runs/<name>/`.
     pub name: String,
-    /// Master seed of every random choice in the run.
+    /// Master seed of every random choice after the teacher's (the dataset's and real set's rollouts,
+    /// the students' initialisation and training, the online rollouts); the teacher has its own
+    /// `teacher.ppo.seed`, so a second seed of the students reuses the teacher.
     pub seed: u64,
     /// Simulator section.
     #[serde(default)]
@@ -132,12 +134,12 @@ impl StageDeps {
         inherits: None,
         sections: &["sim.quad", "sim.dynamics", "sim.world", "sim.sensor", "sim.task", "sim.reward"],
     };
-    /// The PPO teacher: seed, simulator without the camera, teacher.
-    pub const TEACHER: Self = Self { inherits: Some(&Self::REFERENCE), sections: &["seed", "teacher"] };
-    /// The event dataset: the teacher's inputs, the camera and the dataset section.
-    pub const DATASET: Self = Self { inherits: Some(&Self::TEACHER), sections: &["sim.camera", "dataset"] };
-    /// The real-world set (the synthetic stand-in is rendered with the teacher).
-    pub const REAL: Self = Self { inherits: Some(&Self::TEACHER), sections: &["sim.camera", "real"] };
+    /// The PPO teacher: the simulator without the camera and the teacher section (its own seed).
+    pub const TEACHER: Self = Self { inherits: Some(&Self::REFERENCE), sections: &["teacher"] };
+    /// The event dataset: the teacher's inputs, the run's seed, the camera and the dataset section.
+    pub const DATASET: Self = Self { inherits: Some(&Self::TEACHER), sections: &["seed", "sim.camera", "dataset"] };
+    /// The real-world set (the synthetic stand-in is rendered with the teacher, from the run's seed).
+    pub const REAL: Self = Self { inherits: Some(&Self::TEACHER), sections: &["seed", "sim.camera", "real"] };
     /// Offline training and the student's evaluation: the dataset, the real set, the student.
     pub const OFFLINE: Self = Self { inherits: Some(&Self::DATASET), sections: &["real", "student", "offline"] };
     /// Online fine-tuning: offline training's inputs and the online section.
@@ -317,6 +319,15 @@ mod tests {
         changed.offline.iterations += 1;
         assert_ne!(h(&quick, StageDeps::OFFLINE), h(&changed, StageDeps::OFFLINE));
         assert_eq!(h(&quick, StageDeps::DATASET), h(&changed, StageDeps::DATASET));
+        // The teacher trains from its own seed: another run seed re-renders the data, not the teacher.
+        let mut reseeded = quick.clone();
+        reseeded.seed += 1;
+        assert_eq!(h(&quick, StageDeps::TEACHER), h(&reseeded, StageDeps::TEACHER));
+        for deps in [StageDeps::DATASET, StageDeps::REAL, StageDeps::OFFLINE, StageDeps::ONLINE, StageDeps::DAGGER] {
+            assert_ne!(h(&quick, deps), h(&reseeded, deps), "{deps:?}");
+        }
+        reseeded.teacher.ppo.seed += 1;
+        assert_ne!(h(&quick, StageDeps::TEACHER), h(&reseeded, StageDeps::TEACHER));
     }
 
     #[test]
