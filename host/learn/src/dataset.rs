@@ -2,8 +2,9 @@
 //!
 //! The teacher flies `n_envs` environments for `steps_per_env` control steps each, with small Gaussian
 //! perturbations of its actions ([`crate::action_noise`]); the event camera
-//! (`evpilot_sim::events::camera_rig`) renders every step. Row `t` of an episode holds what a student sees and learns at time `t`: the event stack of the
-//! control window that ended at `t` (zeros at an episode's first step), the teacher observation, the
+//! (`evpilot_sim::events::camera_rig`) renders every step. Row `t` of an episode holds what a
+//! student sees and learns at time `t`: the event stack of the control window that ended at `t`
+//! (zeros at an episode's first step), the teacher observation, the
 //! teacher's clean action (the label), the perturbed action that was flown, the gravity-aligned
 //! distance map and the three-band camera distance map at `t`.
 //!
