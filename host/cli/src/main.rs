@@ -8,6 +8,7 @@ mod bench_infer;
 mod bench_ops;
 mod bench_ppo;
 mod bench_render;
+mod compare_cmd;
 mod dagger_cmd;
 mod dataset_cmd;
 mod events_cmd;
@@ -86,6 +87,9 @@ enum Command {
     /// Fly a policy checkpoint on the paper's 20 test forests (or given seeds/densities); write
     /// eval.json, eval.md and top-down plots.
     Eval(teacher_cmd::EvalArgs),
+    /// Two policies' evaluations side by side, each pooled over several `eval` outputs (e.g. one per
+    /// training seed): success rates, their difference with a 95 % interval, and a paired test.
+    Compare(compare_cmd::CompareArgs),
     /// Fly the scripted hover-and-go controller; write a trajectory CSV and a top-down SVG plot.
     Sim(sim::SimArgs),
     /// Render what the event camera sees after a short scripted flight: frame.png and events.png.
@@ -139,6 +143,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Online(args) => online_cmd::run(&args),
         Command::Dagger(args) => dagger_cmd::run(&args),
         Command::Eval(args) => teacher_cmd::eval_cmd(&args),
+        Command::Compare(args) => compare_cmd::run(&args),
         Command::Export(args) => export_cmd::run(&args),
         Command::Experiment(args) => experiment_cmd::run(&args),
         Command::Sil(args) => sil_cmd::run(&args),

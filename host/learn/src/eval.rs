@@ -355,6 +355,72 @@ pub fn difference_interval_95(a: (usize, usize), b: (usize, usize)) -> (f64, f64
     (d - (pa - la).hypot(ub - pb), d + (ua - pa).hypot(pb - lb))
 }
 
+/// Two policies' outcomes on the same forests, counted per forest (the discordant pairs are what a
+/// paired comparison rests on).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PairedOutcomes {
+    /// Forests both policies flew through.
+    pub both: usize,
+    /// Forests only the first flew through.
+    pub only_a: usize,
+    /// Forests only the second flew through.
+    pub only_b: usize,
+    /// Forests neither flew through.
+    pub neither: usize,
+}
+
+impl PairedOutcomes {
+    /// The outcomes of `a` and `b` on the forests (seed and density) both flew; `None` unless they
+    /// flew exactly the same set of forests.
+    pub fn of(a: &[RunResult], b: &[RunResult]) -> Option<Self> {
+        let key = |r: &RunResult| (r.seed, r.density_per_m2.to_bits());
+        let b_by_case: BTreeMap<_, bool> = b.iter().map(|r| (key(r), r.success)).collect();
+        if a.len() != b.len() || b_by_case.len() != b.len() {
+            return None;
+        }
+        let mut p = Self::default();
+        for r in a {
+            match (r.success, *b_by_case.get(&key(r))?) {
+                (true, true) => p.both += 1,
+                (true, false) => p.only_a += 1,
+                (false, true) => p.only_b += 1,
+                (false, false) => p.neither += 1,
+            }
+        }
+        Some(p)
+    }
+
+    /// The sum of two counts (e.g. two training seeds' pairs).
+    pub fn plus(self, o: Self) -> Self {
+        Self {
+            both: self.both + o.both,
+            only_a: self.only_a + o.only_a,
+            only_b: self.only_b + o.only_b,
+            neither: self.neither + o.neither,
+        }
+    }
+
+    /// The two-sided p-value of the exact McNemar test (a sign test on the discordant pairs): the
+    /// chance, if either policy were as likely as the other to be the one that flew through, of a
+    /// split of the `only_a + only_b` discordant forests at least as uneven as this one.
+    pub fn mcnemar_exact_p(&self) -> f64 {
+        let (n, k) = (self.only_a + self.only_b, self.only_a.min(self.only_b));
+        // ln P(X = i) for X ~ Binomial(n, 1/2), from ln C(n, i) built up term by term.
+        let mut ln_c = 0.0f64;
+        let ln_terms: Vec<f64> = (0..=k)
+            .map(|i| {
+                if i > 0 {
+                    ln_c += ((n - i + 1) as f64 / i as f64).ln();
+                }
+                ln_c - n as f64 * std::f64::consts::LN_2
+            })
+            .collect();
+        let max = ln_terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let tail = max.exp() * ln_terms.iter().map(|t| (t - max).exp()).sum::<f64>();
+        (2.0 * tail).min(1.0)
+    }
+}
+
 impl DensitySummary {
     /// The number of successful runs.
     pub fn successes(&self) -> usize {
@@ -536,6 +602,48 @@ mod tests {
         }
         let (l, h) = difference_interval_95((4, 10), (4, 10));
         assert!(l < 0.0 && h > 0.0 && (l + h).abs() < 1e-12, "equal rates: symmetric about 0");
+    }
+
+    #[test]
+    fn paired_outcomes_count_per_forest_and_the_mcnemar_p_is_the_exact_binomial_tail() {
+        let run = |seed, density_per_m2, success| RunResult {
+            index: 0,
+            density_per_m2,
+            seed,
+            success,
+            end: if success { "success" } else { "tree" }.into(),
+            progress_m: 0.0,
+            mean_speed_mps: 0.0,
+            steps: 0,
+            fast_steps: 0,
+            out_of_view_steps: 0,
+        };
+        let a = [run(1, 0.04, true), run(2, 0.04, true), run(3, 0.04, false), run(1, 0.05, false)];
+        // The same forests in another order.
+        let b = [run(1, 0.05, true), run(3, 0.04, false), run(2, 0.04, false), run(1, 0.04, true)];
+        let p = PairedOutcomes::of(&a, &b).unwrap();
+        assert_eq!(p, PairedOutcomes { both: 1, only_a: 1, only_b: 1, neither: 1 });
+        assert_eq!(p.plus(p).only_a, 2);
+        assert_eq!(PairedOutcomes::of(&a, &b[..3]), None, "another forest count");
+        let other = [run(9, 0.04, true), b[1].clone(), b[2].clone(), b[3].clone()];
+        assert_eq!(PairedOutcomes::of(&a, &other), None, "another forest");
+        // Exact binomial tails by hand: 2·(C(10,0) + C(10,1))/2¹⁰ = 22/1024; 2·C(5,0)/2⁵ = 2/32;
+        // 2·(1 + 20 + 190)/2²⁰ for 2 of 20; an even split and no discordant pair give 1.
+        let pairs = |only_a, only_b| PairedOutcomes { only_a, only_b, ..Default::default() };
+        for (pa, pb, want) in
+            [(1, 9, 22.0 / 1024.0), (9, 1, 22.0 / 1024.0), (0, 5, 2.0 / 32.0), (18, 2, 422.0 / 1_048_576.0)]
+        {
+            let got = pairs(pa, pb).mcnemar_exact_p();
+            assert!(((got - want) / want).abs() < 1e-10, "{pa}/{pb}: {got} vs {want}");
+        }
+        assert_eq!(pairs(7, 7).mcnemar_exact_p(), 1.0);
+        assert_eq!(pairs(0, 0).mcnemar_exact_p(), 1.0);
+        // Where C(n, k) and 2⁻ⁿ over- and underflow on their own: 1000 of 2000 discordant pairs each
+        // way is an even split; 900 against 1100 gives 8.457089535503927e-6 (Python: 2·Σ_{i≤900}
+        // comb(2000, i) / 2²⁰⁰⁰ in exact fractions).
+        assert_eq!(pairs(1000, 1000).mcnemar_exact_p(), 1.0);
+        let lopsided = pairs(900, 1100).mcnemar_exact_p();
+        assert!((lopsided / 8.457_089_535_503_927e-6 - 1.0).abs() < 1e-9, "{lopsided}");
     }
 
     #[test]
