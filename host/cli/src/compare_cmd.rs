@@ -115,13 +115,18 @@ fn table(name_a: &str, a: &[(String, EvalReport)], name_b: &str, b: &[(String, E
         let _ = write!(t, "| Same forests: only {name_a} / only {name_b} through (exact McNemar p) |");
         for p in &pairs {
             let _ = match p {
-                Some(p) => write!(t, " {} / {} (p = {:.3}) |", p.only_a, p.only_b, p.mcnemar_exact_p()),
+                Some(p) => write!(t, " {} / {} ({}) |", p.only_a, p.only_b, p_text(p.mcnemar_exact_p())),
                 None => write!(t, " not the same forests |"),
             };
         }
         t.push('\n');
     }
     t
+}
+
+/// A p-value to three decimals, `p < 0.001` below them.
+fn p_text(p: f64) -> String {
+    if p < 0.001 { "p < 0.001".to_owned() } else { format!("p = {p:.3}") }
 }
 
 #[cfg(test)]
@@ -136,18 +141,8 @@ mod tests {
             .iter()
             .map(|&(d, outcomes)| {
                 for (i, &success) in outcomes.iter().enumerate() {
-                    runs.push(RunResult {
-                        index: runs.len(),
-                        density_per_m2: d,
-                        seed: i as u64 + 1,
-                        success,
-                        end: if success { "success" } else { "tree" }.into(),
-                        progress_m: 0.0,
-                        mean_speed_mps: 0.0,
-                        steps: 0,
-                        fast_steps: 0,
-                        out_of_view_steps: 0,
-                    });
+                    let seed = i as u64 + 1;
+                    runs.push(RunResult { index: runs.len(), density_per_m2: d, seed, success, ..Default::default() });
                 }
                 let s = outcomes.iter().filter(|&&x| x).count();
                 DensitySummary {
@@ -178,6 +173,8 @@ mod tests {
         assert!(md.contains("**approx − bc**"), "{md}");
         // 3 discordant forests all one way: p = 2 / 2³.
         assert!(md.contains("3 / 0 (p = 0.250)"), "{md}");
+        assert_eq!(p_text(2.0 / 1024.0), "p = 0.002");
+        assert_eq!(p_text(1e-4), "p < 0.001");
         // A density flown by one side only, and unpaired inputs.
         let c = [report(&[(0.04, &[t, f, f, f]), (0.05, &[t])])];
         assert_eq!(paired(&a, &c, 0.04), None, "two against one");

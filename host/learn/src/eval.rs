@@ -108,7 +108,7 @@ pub fn custom_cases(seeds: &[u64], densities: &[f64]) -> Vec<EvalCase> {
 }
 
 /// Result of one episode.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RunResult {
     /// Case index.
     pub index: usize,
@@ -606,18 +606,7 @@ mod tests {
 
     #[test]
     fn paired_outcomes_count_per_forest_and_the_mcnemar_p_is_the_exact_binomial_tail() {
-        let run = |seed, density_per_m2, success| RunResult {
-            index: 0,
-            density_per_m2,
-            seed,
-            success,
-            end: if success { "success" } else { "tree" }.into(),
-            progress_m: 0.0,
-            mean_speed_mps: 0.0,
-            steps: 0,
-            fast_steps: 0,
-            out_of_view_steps: 0,
-        };
+        let run = |seed, density_per_m2, success| RunResult { seed, density_per_m2, success, ..Default::default() };
         let a = [run(1, 0.04, true), run(2, 0.04, true), run(3, 0.04, false), run(1, 0.05, false)];
         // The same forests in another order.
         let b = [run(1, 0.05, true), run(3, 0.04, false), run(2, 0.04, false), run(1, 0.04, true)];
