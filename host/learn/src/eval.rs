@@ -373,14 +373,17 @@ impl PairedOutcomes {
     /// The outcomes of `a` and `b` on the forests (seed and density) both flew; `None` unless they
     /// flew exactly the same set of forests.
     pub fn of(a: &[RunResult], b: &[RunResult]) -> Option<Self> {
-        let key = |r: &RunResult| (r.seed, r.density_per_m2.to_bits());
-        let b_by_case: BTreeMap<_, bool> = b.iter().map(|r| (key(r), r.success)).collect();
-        if a.len() != b.len() || b_by_case.len() != b.len() {
+        let by_case = |runs: &[RunResult]| -> BTreeMap<_, bool> {
+            runs.iter().map(|r| ((r.seed, r.density_per_m2.to_bits()), r.success)).collect()
+        };
+        let (cases_a, cases_b) = (by_case(a), by_case(b));
+        // A forest flown twice on either side, or one the other did not fly: no pairing.
+        if cases_a.len() != a.len() || cases_b.len() != b.len() || cases_a.keys().ne(cases_b.keys()) {
             return None;
         }
         let mut p = Self::default();
-        for r in a {
-            match (r.success, *b_by_case.get(&key(r))?) {
+        for (x, y) in cases_a.values().zip(cases_b.values()) {
+            match (*x, *y) {
                 (true, true) => p.both += 1,
                 (true, false) => p.only_a += 1,
                 (false, true) => p.only_b += 1,
@@ -616,6 +619,9 @@ mod tests {
         assert_eq!(PairedOutcomes::of(&a, &b[..3]), None, "another forest count");
         let other = [run(9, 0.04, true), b[1].clone(), b[2].clone(), b[3].clone()];
         assert_eq!(PairedOutcomes::of(&a, &other), None, "another forest");
+        let twice = [a[0].clone(), a[0].clone(), a[2].clone(), a[3].clone()];
+        assert_eq!(PairedOutcomes::of(&twice, &b), None, "a forest twice");
+        assert_eq!(PairedOutcomes::of(&twice, &twice), None, "a forest twice on both sides");
         // Exact binomial tails by hand: 2·(C(10,0) + C(10,1))/2¹⁰ = 22/1024; 2·C(5,0)/2⁵ = 2/32;
         // 2·(1 + 20 + 190)/2²⁰ for 2 of 20; an even split and no discordant pair give 1.
         let pairs = |only_a, only_b| PairedOutcomes { only_a, only_b, ..Default::default() };
