@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use evpilot_learn::approx_pilot::evaluate_approximate;
 use evpilot_learn::checkpoint::Checkpoint;
 use evpilot_learn::eval::{self, EvalCase};
 use evpilot_learn::event_pilot::evaluate_student;
@@ -112,6 +113,10 @@ pub struct EvalArgs {
     /// Output directory for eval.json, eval.md and the per-run plots (default: next to the policy).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Fly an event student through its approximate student A(F̂_S(o), o) in the state-only
+    /// simulator instead, no events rendered: the policy the online stage trains.
+    #[arg(long)]
+    pub approximate: bool,
 }
 
 /// The forests of `--seeds` and `--density` (each seed at each density, 0.04 and 0.05 by default), or
@@ -143,12 +148,21 @@ pub fn eval_cmd(args: &EvalArgs) -> Result<()> {
         Some(o) => o.clone(),
         None => args.policy.parent().unwrap_or(Path::new(".")).join("eval"),
     };
-    let label = format!("policy {}", args.policy.display());
+    let through = if args.approximate { " through its approximate student" } else { "" };
+    let label = format!("policy {}{through}", args.policy.display());
     let ckpt = Checkpoint::load(&args.policy).with_context(|| format!("loading policy {}", args.policy.display()))?;
-    let report = if ckpt.metadata.get("format").map(String::as_str) == Some(evpilot_learn::student_model::FORMAT) {
-        // An event student: events are rendered online with the config's camera.
+    let student = ckpt.metadata.get("format").map(String::as_str) == Some(evpilot_learn::student_model::FORMAT);
+    if args.approximate && !student {
+        anyhow::bail!("--approximate flies an event student; {} is not one", args.policy.display());
+    }
+    let report = if student {
         let bar = eval_bar(cases.len());
-        let r = evaluate_student(&model, &label, &cases, &args.policy, Some(&out), &|| bar.inc(1))?;
+        let r = if args.approximate {
+            evaluate_approximate(&model, &label, &cases, &args.policy, Some(&out), &|| bar.inc(1))?
+        } else {
+            // Events are rendered online with the config's camera.
+            evaluate_student(&model, &label, &cases, &args.policy, Some(&out), &|| bar.inc(1))?
+        };
         bar.finish_and_clear();
         r.write(&out)?;
         r

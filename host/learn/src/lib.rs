@@ -7,6 +7,7 @@
 
 pub mod action_noise;
 pub mod adam;
+pub mod approx_pilot;
 pub mod checkpoint;
 pub mod curve;
 pub mod dagger;

@@ -464,7 +464,6 @@ pub fn train(
     let t0 = Instant::now();
     let mut laps = Laps::from(t0);
     let mut teacher = teacher.clone();
-    let nets = &student.nets;
     while round < cfg.rounds {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(round as u64);
@@ -478,10 +477,7 @@ pub fn train(
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
         for _ in 0..cfg.rollout_steps {
             let obs: Vec<f32> = envs.iter().flat_map(|e| e.observation().iter().copied()).collect();
-            let student_actions = tch::no_grad(|| {
-                let o = student.obs_tensor(obs.clone());
-                crate::mlp::tensor_to_vec(&nets.decoder.forward(&nets.approx.forward(&o), &o))
-            });
+            let student_actions = student.approximate_actions(obs.clone());
             for (e, env) in envs.iter_mut().enumerate() {
                 let row = &obs[e * obs_dim..(e + 1) * obs_dim];
                 let a_t = teacher.action(row);

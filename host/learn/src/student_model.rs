@@ -6,6 +6,7 @@
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
+use tch::nn::Module;
 use tch::{Device, Tensor};
 
 use crate::checkpoint::Checkpoint;
@@ -90,6 +91,15 @@ impl Student {
         self.obs_norm.apply_rows(&mut rows);
         let b = (rows.len() / self.shapes.obs_dim) as i64;
         Tensor::from_slice(&rows).view([b, self.shapes.obs_dim as i64]).to_device(self.nets.vs.device())
+    }
+
+    /// The approximate student's actions A(F̂_S(o), o) for the observation rows `obs` (`obs_dim`
+    /// values each), 4 per row: the policy the online stage rolls out and trains, no events needed.
+    pub fn approximate_actions(&self, obs: Vec<f32>) -> Vec<f32> {
+        tch::no_grad(|| {
+            let o = self.obs_tensor(obs);
+            crate::mlp::tensor_to_vec(&self.nets.decoder.forward(&self.nets.approx.forward(&o), &o))
+        })
     }
 
     /// Observation indices of the deployed step's vector input (`evpilot_core::policy`): command in
