@@ -153,6 +153,7 @@ mod tests {
                     mean_distance_before_crash_m: None,
                     crash_causes: Default::default(),
                     flight_out_of_view: None,
+                    feature_gap_l1: None,
                 }
             })
             .collect();

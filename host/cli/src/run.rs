@@ -184,7 +184,7 @@ fn reference_stage(cfg: &PipelineConfig, run_dir: &Path, force: bool, r: Referen
             let fly = |case: &EvalCase, scenario: Scenario| {
                 let run =
                     fly_msp(&model, &cfg.fc, scenario, LinkFaults::default(), case.seed, &mut HoverAndGo::default())?;
-                Ok::<_, LearnError>((run.samples, run.stats))
+                Ok::<_, LearnError>((run.samples, run.stats).into())
             };
             eval::evaluate_with(&model, r.label(), &cases, &fly, Some(&stage.dir), &|| bar.inc(1))?
         }

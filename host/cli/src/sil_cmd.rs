@@ -213,7 +213,7 @@ pub fn sil(
             let verdict = Expected::of_link(&link, &cfg.fc, period_ms).judge(&run, &[], (&[], &[]), period_ms);
             verdicts.lock().map_err(|_| poisoned(out))?.push((case.index, verdict));
         }
-        Ok((run.samples, run.stats))
+        Ok((run.samples, run.stats).into())
     };
     let label = "Approx IL student, int8 blob via MSP + simulated FC";
     let fixed = eval::evaluate_with(&model, label, cases, &fly_fixed, Some(&out.join("fixed")), &|| bar.inc(1))?;
@@ -227,7 +227,7 @@ pub fn sil(
         let mut pilot = FloatPilot { pilot: EventPilot::load(checkpoint)?, prev_action: None, obs: Vec::new() };
         let run = fly_msp_events(&model, &cfg.fc, scenario, link, case.seed ^ faults.fault_seed, case.seed, &mut pilot)
             .map_err(learn_error)?;
-        Ok((run.samples, run.stats))
+        Ok((run.samples, run.stats).into())
     };
     let label = "Approx IL student, float via MSP + simulated FC";
     let float = eval::evaluate_with(&model, label, cases, &fly_float, Some(&out.join("float")), &|| bar.inc(1))?;
@@ -362,7 +362,7 @@ pub fn sil_process(
         }
         let (samples, stats) = (p.run.samples.clone(), p.run.stats);
         flights.lock().map_err(|_| poisoned(out))?.push(p);
-        Ok((samples, stats))
+        Ok((samples, stats).into())
     };
     let label = match protocol {
         FcProtocol::Msp => "Approx IL student, int8 blob in the evpilot-companion process (MSP)",
@@ -461,7 +461,7 @@ pub fn sil_sitl(
             m.1.extend(&run.round_trip_s);
             m.2 += run.state_packets;
         }
-        Ok((run.samples, run.stats))
+        Ok((run.samples, run.stats).into())
     };
     let fly_fixed = |case: &eval::EvalCase, scenario| {
         let mut arena = vec![0i8; blob.arena_len];

@@ -202,8 +202,9 @@ pub fn summary_lines(r: &eval::EvalReport) -> String {
     r.per_density
         .iter()
         .map(|s| {
+            let gap = s.feature_gap_l1.map_or(String::new(), |g| format!(", feature gap |h_S − F̂_S(o)| {g:.4}"));
             format!(
-                "δ = {}: success {} ({} runs, 95 % interval), mean velocity {:.2} m/s, crashes {:?}, flight out of the camera's view {}\n",
+                "δ = {}: success {} ({} runs, 95 % interval), mean velocity {:.2} m/s, crashes {:?}, flight out of the camera's view {}{gap}\n",
                 s.density_per_m2,
                 s.success_text(),
                 s.runs,

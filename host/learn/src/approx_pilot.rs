@@ -56,7 +56,7 @@ pub fn evaluate_approximate(
             ApproximatePilot::new(Student::from_checkpoint(&ckpt, path, tch::Device::Cpu)?, model.obs_dim())?;
         let mut env = Env::new(model.clone(), scenario);
         let samples = env.fly(&mut pilot)?;
-        Ok((samples, env.state().stats))
+        Ok((samples, env.state().stats).into())
     };
     eval::evaluate_with(model, label, cases, &fly_case, out_dir, on_done)
 }

@@ -132,6 +132,9 @@ pub struct RunResult {
     /// Those of them whose direction of flight lay outside the camera's horizontal field of view.
     #[serde(default)]
     pub out_of_view_steps: u32,
+    /// An event student's feature gap along the flight ([`Flown::feature_gap_l1`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feature_gap_l1: Option<f64>,
 }
 
 /// Horizontal speed above which a step's direction of flight counts for the camera's view, m/s.
@@ -176,6 +179,9 @@ pub struct DensitySummary {
     /// Fraction of the runs' fast steps flown outside the camera's view (`None` without fast steps).
     #[serde(default)]
     pub flight_out_of_view: Option<f64>,
+    /// Mean over the runs of [`RunResult::feature_gap_l1`] (`None` for policies without one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feature_gap_l1: Option<f64>,
 }
 
 /// Everything one evaluation produced.
@@ -191,8 +197,27 @@ pub struct EvalReport {
     pub runs: Vec<RunResult>,
 }
 
-/// How one case is flown: samples (start included) and the episode statistics.
-pub type FlyFn<'a> = dyn Fn(&EvalCase, Scenario) -> Result<(Vec<Sample>, EpisodeStats), LearnError> + Sync + 'a;
+/// One flown case.
+#[derive(Clone, Debug)]
+pub struct Flown {
+    /// Samples, start included.
+    pub samples: Vec<Sample>,
+    /// Episode statistics.
+    pub stats: EpisodeStats,
+    /// For an event student, the mean over its steps of the mean absolute difference between its
+    /// encoder's features h_S and its approximate student's F̂_S(o): how far from the features the
+    /// online stage trained A on the student's own flight takes it.
+    pub feature_gap_l1: Option<f64>,
+}
+
+impl From<(Vec<Sample>, EpisodeStats)> for Flown {
+    fn from((samples, stats): (Vec<Sample>, EpisodeStats)) -> Self {
+        Self { samples, stats, feature_gap_l1: None }
+    }
+}
+
+/// How one case is flown.
+pub type FlyFn<'a> = dyn Fn(&EvalCase, Scenario) -> Result<Flown, LearnError> + Sync + 'a;
 
 /// Flies every case with `fly` in parallel; writes `runNN.csv` and `runNN.svg` into `out_dir` if given.
 pub fn evaluate_with(
@@ -216,7 +241,7 @@ pub fn evaluate_with(
             one_torch_thread_here();
             let scenario = case.scenario(model);
             let forest = out_dir.map(|_| scenario.forest.clone());
-            let (samples, stats) = fly(case, scenario)?;
+            let Flown { samples, stats, feature_gap_l1 } = fly(case, scenario)?;
             let (fast_steps, out_of_view_steps) = flight_out_of_view(&samples, hfov_deg);
             if let (Some(dir), Some(forest)) = (out_dir, forest) {
                 write_run(dir, case, &forest, &samples, &stats)?;
@@ -233,6 +258,7 @@ pub fn evaluate_with(
                 steps: stats.steps,
                 fast_steps,
                 out_of_view_steps,
+                feature_gap_l1,
             })
         })
         .collect::<Result<Vec<_>, LearnError>>()?;
@@ -270,7 +296,7 @@ pub fn evaluate_policy(
     let fly = |_: &EvalCase, scenario: Scenario| {
         let mut env = Env::new(model.clone(), scenario);
         let samples = env.fly(make_policy().as_mut())?;
-        Ok((samples, env.state().stats))
+        Ok((samples, env.state().stats).into())
     };
     evaluate_with(model, policy, cases, &fly, out_dir, on_done)
 }
@@ -315,9 +341,16 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
                     .then(|| crashed.iter().map(|r| r.progress_m).sum::<f64>() / crashed.len() as f64),
                 crash_causes,
                 flight_out_of_view: out_of_view_share(rs.iter().copied()),
+                feature_gap_l1: mean_feature_gap(rs.iter().copied()),
             }
         })
         .collect()
+}
+
+/// Mean feature gap of those of `runs` that have one (`None` if none has).
+fn mean_feature_gap<'a>(runs: impl Iterator<Item = &'a RunResult>) -> Option<f64> {
+    let gaps: Vec<f64> = runs.filter_map(|r| r.feature_gap_l1).collect();
+    (!gaps.is_empty()).then(|| gaps.iter().sum::<f64>() / gaps.len() as f64)
 }
 
 /// Fraction of the fast steps of `runs` flown outside the camera's view (`None` without fast steps).
@@ -486,6 +519,14 @@ impl EvalReport {
                 s.mean_velocity_mps
             );
         }
+        let gaps: Vec<String> = self
+            .per_density
+            .iter()
+            .filter_map(|s| s.feature_gap_l1.map(|g| format!("{g:.4} at δ = {}", s.density_per_m2)))
+            .collect();
+        if !gaps.is_empty() {
+            let _ = writeln!(m, "\nFeature gap along the flights, mean |h_S − F̂_S(o)|: {}.", gaps.join(", "));
+        }
         let _ = writeln!(
             m,
             "\n| Run | δ | Seed | End | Progress [m] | Mean speed [m/s] | Steps |\n|---|---|---|---|---|---|---|"
@@ -540,7 +581,7 @@ mod tests {
             scenario.forest = Forest::from_trees(&model.cfg.world, trees.clone());
             let mut env = Env::new(model.clone(), scenario);
             let samples = env.fly(straight().as_mut())?;
-            Ok((samples, env.state().stats))
+            Ok((samples, env.state().stats).into())
         };
         let case = EvalCase { index: 0, density_per_m2: 0.04, seed: 1 };
         let report = evaluate_with(model, "straight", &[case], &fly, None, &|| ()).unwrap();
@@ -570,6 +611,7 @@ mod tests {
             mean_distance_before_crash_m: None,
             crash_causes: BTreeMap::new(),
             flight_out_of_view: None,
+            feature_gap_l1: None,
         };
         assert_eq!(s.success_text(), "0.40 (0.17–0.69)");
         assert_eq!(s.successes(), 4);
@@ -660,7 +702,7 @@ mod tests {
         let fly = |_: &EvalCase, scenario: Scenario| {
             seen.lock().unwrap().push(tch::get_num_threads());
             let env = Env::new(model.clone(), scenario);
-            Ok((Vec::new(), env.state().stats))
+            Ok((Vec::new(), env.state().stats).into())
         };
         let cases: Vec<_> = (0..8).map(|i| EvalCase { index: i, density_per_m2: 0.04, seed: i as u64 }).collect();
         evaluate_with(&model, "threads", &cases, &fly, None, &|| ()).unwrap();
@@ -681,6 +723,7 @@ mod tests {
             steps: 10,
             fast_steps: 8,
             out_of_view_steps: if d == 0.05 { 2 } else { 0 },
+            feature_gap_l1: (d == 0.05).then_some(progress_m / 100.0),
         };
         let runs = [run(0.05, "tree", false, 10.0), run(0.04, "success", true, 41.0), run(0.05, "ground", false, 20.0)];
         let s = summarise(&runs);
@@ -690,6 +733,10 @@ mod tests {
         assert_eq!(s[1].mean_distance_before_crash_m, Some(15.0));
         assert_eq!(s[1].crash_causes, BTreeMap::from([("ground".into(), 1), ("tree".into(), 1)]));
         assert_eq!((s[0].flight_out_of_view, s[1].flight_out_of_view), (Some(0.0), Some(0.25)));
+        assert_eq!(s[0].feature_gap_l1, None, "no run has a gap");
+        assert!((s[1].feature_gap_l1.unwrap() - 0.15).abs() < 1e-12, "mean of 0.10 and 0.20");
+        let report = EvalReport { policy: "p".into(), command_speed_mps: 10.0, per_density: s, runs: runs.to_vec() };
+        assert!(report.markdown().contains("mean |h_S − F̂_S(o)|: 0.1500 at δ = 0.05."), "{}", report.markdown());
     }
 
     /// A sample flying at `speed_mps` along world +x with the heading `yaw_deg` counter-clockwise.

@@ -5,15 +5,16 @@
 
 use evpilot_sim::events::camera_rig::EventCamera;
 use evpilot_sim::trajectory::Sample;
-use evpilot_sim::{Env, EnvModel, EpisodeStats, Scenario};
+use evpilot_sim::{Env, EnvModel, Scenario};
 use tch::Tensor;
+use tch::nn::Module;
 
 use std::path::Path;
 
 use crate::checkpoint::Checkpoint;
 use crate::dataset::shapes_of;
 use crate::error::LearnError;
-use crate::eval::{self, EvalCase, EvalReport};
+use crate::eval::{self, EvalCase, EvalReport, Flown};
 use crate::student::EncoderState;
 use crate::student_model::Student;
 
@@ -22,13 +23,16 @@ use crate::student_model::Student;
 pub struct EventPilot {
     student: Student,
     state: EncoderState,
+    /// Sum over the steps since the last reset of mean |h_S − F̂_S(o)|, and the steps.
+    gap_sum: f64,
+    gap_steps: u32,
 }
 
 impl EventPilot {
     /// A pilot with a fresh recurrent state.
     pub fn new(student: Student) -> Self {
         let state = student.nets.encoder.initial_state();
-        Self { student, state }
+        Self { student, state, gap_sum: 0.0, gap_steps: 0 }
     }
 
     /// A pilot on the CPU for the student checkpoint at `path`.
@@ -41,9 +45,16 @@ impl EventPilot {
         &self.student
     }
 
-    /// Forgets the recurrent state (a new flight).
+    /// Forgets the recurrent state and the feature gap (a new flight).
     pub fn reset(&mut self) {
         self.state = self.student.nets.encoder.initial_state();
+        (self.gap_sum, self.gap_steps) = (0.0, 0);
+    }
+
+    /// Mean over the steps since the last reset of the mean absolute difference between the
+    /// encoder's features h_S and the approximate student's F̂_S(o) (`None` before the first step).
+    pub fn feature_gap_l1(&self) -> Option<f64> {
+        (self.gap_steps > 0).then(|| self.gap_sum / f64::from(self.gap_steps))
     }
 
     /// The action for the event stack `counts` (`H × W × C`) of the last control window and the
@@ -55,23 +66,26 @@ impl EventPilot {
         let dev = self.student.nets.vs.device();
         let x = Tensor::from_slice(&x).view([1, h, w, c]).permute([0, 3, 1, 2]).to_device(dev);
         let obs = self.student.obs_tensor(obs.to_vec());
-        let a = tch::no_grad(|| {
+        let (a, gap) = tch::no_grad(|| {
             let feat = self.student.nets.encoder.forward_t(&x, &mut self.state, false);
-            self.student.nets.decoder.forward(&feat, &obs)
+            let gap = (&feat - self.student.nets.approx.forward(&obs)).abs().mean(tch::Kind::Float);
+            (self.student.nets.decoder.forward(&feat, &obs), gap.double_value(&[]))
         });
+        self.gap_sum += gap;
+        self.gap_steps += 1;
         let v = crate::mlp::tensor_to_vec(&a);
         core::array::from_fn(|k| v[k])
     }
 }
 
 /// Flies `pilot` through `scenario` with an event camera seeded by `camera_seed` until the episode
-/// ends; returns the samples (start included) and the episode statistics.
+/// ends; returns the samples (start included), the episode statistics and the feature gap.
 pub fn fly(
     model: &EnvModel,
     pilot: &mut EventPilot,
     scenario: Scenario,
     camera_seed: u64,
-) -> Result<(Vec<Sample>, EpisodeStats), LearnError> {
+) -> Result<Flown, LearnError> {
     let hwc = shapes_of(model).events_hwc;
     if hwc != pilot.student.shapes.events_hwc {
         return Err(LearnError::Data {
@@ -96,7 +110,7 @@ pub fn fly(
         let out = env.step_recording(action, &mut substeps)?;
         samples.push(Sample::of(env.time_s(), env.quad(), action, out.reward));
         if out.done.is_some() {
-            return Ok((samples, env.state().stats));
+            return Ok(Flown { samples, stats: env.state().stats, feature_gap_l1: pilot.feature_gap_l1() });
         }
         cam.step(&before, &substeps, &mut counts)?;
     }
@@ -151,22 +165,34 @@ mod tests {
             student.nets.decoder.forward(&h, &student.obs_tensor(labels.obs.clone()))
         });
         let batched = crate::mlp::tensor_to_vec(&batched);
-        // The pilot, one row at a time, reset at every episode start.
+        let approx = tch::no_grad(|| student.nets.approx.forward(&student.obs_tensor(labels.obs.clone())));
+        let approx = crate::mlp::tensor_to_vec(&approx);
+        // The pilot, one row at a time, reset at every episode start; its feature gap is the mean
+        // over the episode's rows so far of the batched features' mean |h_S − F̂_S(o)|.
         let mut pilot = EventPilot::new(make());
         let n = seqs.stack_len();
+        let mut gaps = Vec::new();
         for r in 0..seqs.rows() {
             if seqs.starts_episode(r) {
                 pilot.reset();
+                gaps.clear();
+                assert_eq!(pilot.feature_gap_l1(), None);
             }
             let a = pilot.act(&seqs.events[r * n..(r + 1) * n], &labels.obs[r * 33..(r + 1) * 33]);
             for k in 0..4 {
                 assert!((a[k] - batched[r * 4 + k]).abs() < 1e-5, "row {r}: {a:?} vs {:?}", &batched[r * 4..r * 4 + 4]);
             }
+            let row = r * 8..(r + 1) * 8;
+            gaps.push(h[row.clone()].iter().zip(&approx[row]).map(|(h, g)| f64::from(h - g).abs()).sum::<f64>() / 8.0);
+            let expected = gaps.iter().sum::<f64>() / gaps.len() as f64;
+            let gap = pilot.feature_gap_l1().unwrap();
+            assert!(expected > 0.0 && (gap - expected).abs() < 1e-5, "row {r}: gap {gap} vs {expected}");
         }
         let case = &crate::eval::paper_cases()[0];
-        let (samples, stats) = fly(&model, &mut pilot, case.scenario(&model), 1).unwrap();
+        let Flown { samples, stats, feature_gap_l1 } = fly(&model, &mut pilot, case.scenario(&model), 1).unwrap();
         assert_eq!(samples.len(), stats.steps as usize + 1, "one sample per step and the start");
         assert!(stats.done.is_some());
+        assert!(feature_gap_l1.is_some_and(|g| g.is_finite() && g > 0.0), "{feature_gap_l1:?}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 }
