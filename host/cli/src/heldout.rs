@@ -6,13 +6,15 @@
 //!
 //! Each method is a stage of its own, keyed by its policy's inputs and the `eval` section: a changed
 //! stage re-evaluates only the policies it changed, and a crash loses only the method in flight.
-//! Events are rendered online for the event students, as on the test forests; no per-run plots are
+//! Events are rendered online for the event students, as on the test forests (the approx-IL student
+//! also flies through its approximate student, without events: `online-approx`); no per-run plots are
 //! written (the per-run results are in each `eval.json` and `eval.md`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use evpilot_learn::approx_pilot::evaluate_approximate;
 use evpilot_learn::eval::{self, EvalCase, EvalReport};
 use evpilot_learn::event_pilot::evaluate_student;
 use evpilot_learn::teacher::TeacherPolicy;
@@ -30,6 +32,16 @@ pub enum HeldoutPolicy {
     Teacher(PathBuf),
     /// An event-student checkpoint (events rendered online).
     Student(PathBuf),
+    /// An event-student checkpoint flown through its approximate student A(F̂_S(o), o) in the
+    /// state-only simulator (no events: the policy the online stage trains).
+    Approximate(PathBuf),
+}
+
+impl HeldoutPolicy {
+    /// Whether flying it renders events.
+    pub fn renders_events(&self) -> bool {
+        matches!(self, Self::Student(_))
+    }
 }
 
 /// One policy of the main job to fly on the held-out forests.
@@ -52,6 +64,8 @@ pub struct HeldoutResult {
     pub stage: String,
     /// Its report.
     pub report: EvalReport,
+    /// Whether its flights rendered events ([`HeldoutPolicy::renders_events`]).
+    pub rendered: bool,
     /// Wall time of the evaluation, s.
     pub wall_s: f64,
 }
@@ -80,7 +94,8 @@ pub fn heldout_stage(
             if stage.is_done() && !force {
                 tracing::info!("stage heldout/{}: output exists for config {hash}, skipped", m.stage);
                 let report = EvalReport::read(&json).context("reading an earlier held-out evaluation")?;
-                return Ok(HeldoutResult { stage: m.stage.clone(), report, wall_s: stage.wall_s() });
+                let rendered = m.policy.renders_events();
+                return Ok(HeldoutResult { stage: m.stage.clone(), report, rendered, wall_s: stage.wall_s() });
             }
             let bar = progress_bar(
                 cases.len(),
@@ -94,7 +109,7 @@ pub fn heldout_stage(
             report.write(&stage.dir)?;
             stage.write_wall_s(wall_s)?;
             stage.mark_done()?;
-            Ok(HeldoutResult { stage: m.stage.clone(), report, wall_s })
+            Ok(HeldoutResult { stage: m.stage.clone(), report, rendered: m.policy.renders_events(), wall_s })
         })
         .collect()
 }
@@ -118,5 +133,7 @@ fn fly(model: &EnvModel, m: &HeldoutMethod, cases: &[EvalCase], on_done: &(dyn F
         }
         HeldoutPolicy::Student(path) => evaluate_student(model, &m.label, cases, path, None, on_done)
             .with_context(|| format!("flying student {}", path.display()))?,
+        HeldoutPolicy::Approximate(path) => evaluate_approximate(model, &m.label, cases, path, None, on_done)
+            .with_context(|| format!("flying student {} through F̂_S", path.display()))?,
     })
 }

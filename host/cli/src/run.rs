@@ -14,7 +14,8 @@
 //! `sil`, that blob flown on the test forests in the in-process software-in-the-loop harness (events
 //! rendered online, MSP bytes to the simulated flight controller), beside its float student. Then
 //! `heldout/<stage>` flies the teacher, the scripted controller and the four students again on the
-//! config's held-out forests (`crate::heldout`), where 95 % intervals are narrow enough to rank them;
+//! config's held-out forests (`crate::heldout`), where 95 % intervals are narrow enough to rank them,
+//! and the approx-IL student once more through F̂_S without events (`heldout/online-approx`);
 //! the report gives Approx IL's differences to BC, BC+DAgger and the teacher with their intervals.
 
 use std::fmt::Write as _;
@@ -254,7 +255,7 @@ fn report(
     }
     for h in stages.heldout {
         let runs = h.report.runs.len();
-        let rendering = if h.stage == "teacher" || h.stage == "sim-eval" { "" } else { ", events rendered online" };
+        let rendering = if h.rendered { ", events rendered online" } else { "" };
         let _ =
             writeln!(r, "| heldout/{} (evaluation on {runs} held-out forests{rendering}) | {:.2} |", h.stage, h.wall_s);
     }
@@ -418,7 +419,9 @@ fn heldout_section(r: &mut String, heldout: &[HeldoutResult]) {
         "\n## Held-out forests ({per_density} per δ)\n\n\
          The same policies, start, command and success rule on {per_density} more forests per δ (seeds from {}, \
          disjoint from the test forests and from the forests the teacher's checkpoints were chosen on; \
-         `heldout/<stage>/eval.md` lists every run).\n",
+         `heldout/<stage>/eval.md` lists every run). The approx-IL student flies twice: with events, and through \
+         F̂_S in the state-only simulator as the online stage trained it; the difference is what its online \
+         training did not carry over to the event encoder's features.\n",
         eval::HELDOUT_SEED_BASE
     );
     summary_table(r, heldout.iter().map(|h| &h.report));
@@ -458,6 +461,12 @@ fn heldout_methods(methods: &[Method], dirs: &PolicyDirs<'_>) -> Vec<HeldoutMeth
         method("sim-eval", StageDeps::REFERENCE, HeldoutPolicy::Scripted),
         method("offline", StageDeps::OFFLINE, HeldoutPolicy::Student(OfflineFiles::in_dir(dirs.offline).student)),
         method("online", StageDeps::ONLINE, HeldoutPolicy::Student(OnlineFiles::in_dir(dirs.online).student)),
+        HeldoutMethod {
+            stage: "online-approx".into(),
+            label: "Approx IL through F̂_S (state-only simulator, no events: what the online stage trains)".into(),
+            deps: StageDeps::ONLINE,
+            policy: HeldoutPolicy::Approximate(OnlineFiles::in_dir(dirs.online).student),
+        },
     ];
     for (from, dir) in dirs.baselines {
         out.push(method(

@@ -261,9 +261,15 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(d.join("runs/tiny/real/manifest.json").exists(), "the stand-in real-world set");
     assert!(report.contains("## Held-out forests (1 per δ)"), "{report}");
     let heldout = report.split("## Held-out forests").nth(1).unwrap();
-    for row in ["| PPO state teacher |", "| BC event student (offline) |", "| DAgger (online rendering) |"] {
+    for row in [
+        "| PPO state teacher |",
+        "| BC event student (offline) |",
+        "| DAgger (online rendering) |",
+        "| Approx IL through F̂_S (state-only simulator, no events: what the online stage trains) |",
+    ] {
         assert!(heldout.contains(row), "held-out {row}: {heldout}");
     }
+    assert!(report.contains("| heldout/online-approx (evaluation on 2 held-out forests) |"), "no rendering: {report}");
     assert_eq!(report.matches("| Approx IL minus |").count(), 2, "comparisons on the test and held-out forests");
     assert_eq!(heldout.matches("| BC+DAgger | ").count(), 1, "{heldout}");
     assert!(d.join("runs/tiny/heldout/online/eval.json").exists() && d.join("runs/tiny/heldout/online/.done").exists());
@@ -284,7 +290,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     assert!(report.contains("12 steps in 4 shards"), "{report}");
     let second = run();
     assert!(second.status.success());
-    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 16, "10 stages, 6 held-out");
+    assert_eq!(String::from_utf8_lossy(&second.stderr).matches("skipped").count(), 17, "10 stages, 7 held-out");
     assert_eq!(std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap(), report, "same numbers on a re-run");
     // The exported blob through the Betaflight SITL protocol, our simulated FC on the other end.
     let sitl = evpilot(&["sil", "--config", cfg.to_str().unwrap(), "--runs-dir", "runs", "--fc", "sitl-sim"], &d);
