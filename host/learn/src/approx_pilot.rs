@@ -33,7 +33,7 @@ impl Policy for ApproximatePilot {
     fn reset(&mut self) {}
 
     fn act(&mut self, env: &Env) -> [f32; 4] {
-        let a = self.student.approximate_actions(env.observation().to_vec(), None);
+        let a = self.student.approximate_actions(env.observation().to_vec());
         core::array::from_fn(|k| a[k])
     }
 }
@@ -86,7 +86,7 @@ mod tests {
             rows.extend_from_slice(env.observation());
             env.step([0.2, 0.0, 0.0, 0.0]).unwrap();
         }
-        let batched = student.approximate_actions(rows.clone(), None);
+        let batched = student.approximate_actions(rows.clone());
         let mut pilot = ApproximatePilot::new(student, obs_dim).unwrap();
         let mut env = Env::new(model.clone(), case.scenario(&model));
         for r in 0..5 {

@@ -19,14 +19,6 @@
 //! L1(F̂_S(o), h_S), which also trains F̂_S. The event encoder and every unselected parameter stay
 //! bit-identical.
 //!
-//! **Encoder residuals** (`residuals`, off by default; an extension, not in the paper): the deployed
-//! student runs A on h_S, which differs from F̂_S(o) by the encoder's error, so A trained on clean
-//! F̂_S(o) may lean on detail h_S does not carry. With `residuals`, the online loss adds to F̂_S(o) the
-//! residual h_S − F̂_S(o′) of a random offline row o′ of the alignment batch (not differentiated), and
-//! with `rollouts_and_updates` the rollouts' student flies F̂_S(o) + r as well, r walking along
-//! consecutive offline rows so that it drifts through a flight as the encoder's error does. Still no
-//! event is rendered: the residuals come from the precomputed h_S.
-//!
 //! Files in the output directory: `last.safetensors` (resume point: student, Adam, aggregated data,
 //! counters), `student.safetensors` (the fine-tuned student), `log.csv`, `curve.svg`/`.png`.
 
@@ -74,21 +66,6 @@ impl Trainable {
             Self::LastLayer => rest.starts_with("head2."),
         }
     }
-}
-
-/// Where the online stage adds the encoder's residuals r = h_S − F̂_S(o′) of offline rows o′ to the
-/// approximate student's features F̂_S(o), so that A trains on (and the rollouts fly) features with
-/// the event encoder's error, not only the clean approximation (see the module docs).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Residuals {
-    /// Clean F̂_S(o) everywhere (the paper's method).
-    #[default]
-    Off,
-    /// The online loss trains A on F̂_S(o) + r; the rollouts fly clean F̂_S(o).
-    Updates,
-    /// The rollouts fly F̂_S(o) + r too, r walking along consecutive offline rows.
-    RolloutsAndUpdates,
 }
 
 /// The adaptive sampling rule (see the module docs).
@@ -151,8 +128,6 @@ pub struct OnlineConfig {
     pub buffer_capacity: usize,
     /// Adaptive sampling.
     pub sampling: Sampling,
-    /// Where the encoder's residuals are added to F̂_S (needs the offline alignment's rows).
-    pub residuals: Residuals,
 }
 
 impl Default for OnlineConfig {
@@ -171,7 +146,6 @@ impl Default for OnlineConfig {
             align_batch: 512,
             buffer_capacity: 500_000,
             sampling: Sampling::default(),
-            residuals: Residuals::Off,
         }
     }
 }
@@ -202,9 +176,6 @@ impl OnlineConfig {
         }
         if !(self.max_grad_norm.is_finite() && self.max_grad_norm > 0.0) {
             return bad("online.max_grad_norm", self.max_grad_norm.to_string(), "> 0");
-        }
-        if self.residuals != Residuals::Off && !self.offline_align {
-            return bad("online.residuals", format!("{:?}", self.residuals), "\"off\" without the offline alignment");
         }
         Ok(())
     }
@@ -389,63 +360,14 @@ fn losses(
     let a_off = tensor(pick(&set.action, 4, &rows), 4);
     let h_s = tensor(pick(&set.h_s, d, &rows), d);
     let h_off = nets.approx.forward(&o_off);
-    let h_online = if cfg.residuals == Residuals::Off {
-        h_approx
-    } else {
-        // Online row i gets the residual of alignment row i mod m (the alignment rows are random).
-        let m = cfg.align_batch as i64;
-        let idx: Vec<i64> = (0..cfg.batch_size as i64).map(|i| i % m).collect();
-        h_approx + (&h_s - h_off.detach()).index_select(0, &Tensor::from_slice(&idx))
-    };
     let actions =
-        nets.decoder.forward(&Tensor::cat(&[&h_online, &h_s, &h_off], 0), &Tensor::cat(&[&o, &o_off, &o_off], 0));
+        nets.decoder.forward(&Tensor::cat(&[&h_approx, &h_s, &h_off], 0), &Tensor::cat(&[&o, &o_off, &o_off], 0));
     let sq = (actions - Tensor::cat(&[&a_t, &a_off, &a_off], 0)).square();
     let (n, m) = (cfg.batch_size as i64, cfg.align_batch as i64);
     let online = sq.narrow(0, 0, n).mean(Kind::Float);
     // The two offline terms have `m` rows each: their mean over the `2m` rows, doubled, is their sum.
     let align = sq.narrow(0, n, 2 * m).mean(Kind::Float) * 2.0 + (&h_off - &h_s).abs().mean(Kind::Float);
     (online, Some(align))
-}
-
-/// The rollouts' residual walk ([`Residuals::RolloutsAndUpdates`]): each env reads the residual of
-/// one offline row per step, moving on to the next row, so that the residual drifts along a flight as
-/// the encoder's error does; each new episode, and the end of the set, starts at a random row.
-struct ResidualWalk<'a> {
-    set: &'a AlignSet,
-    cursors: Vec<usize>,
-    rng: ChaCha8Rng,
-}
-
-impl<'a> ResidualWalk<'a> {
-    /// A walk for `envs` envs; its own generator leaves the rollout's draws as without residuals.
-    fn new(set: &'a AlignSet, envs: usize, seed: u64, round: usize) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream((1 << 32) | round as u64);
-        let cursors = (0..envs).map(|_| rng.random_range(0..set.rows())).collect();
-        Self { set, cursors, rng }
-    }
-
-    /// h_S − F̂_S(o′) of each env's current row, `envs × feature_dim`; then every cursor moves on.
-    fn step(&mut self, student: &Student) -> Tensor {
-        let (set, obs_dim) = (self.set, self.set.obs.len() / self.set.rows());
-        let d = set.h_s.len() / set.rows();
-        let r = tch::no_grad(|| {
-            tensor(pick(&set.h_s, d, &self.cursors), d)
-                - student.nets.approx.forward(&student.obs_tensor(pick(&set.obs, obs_dim, &self.cursors)))
-        });
-        for c in &mut self.cursors {
-            *c += 1;
-            if *c == set.rows() {
-                *c = self.rng.random_range(0..set.rows());
-            }
-        }
-        r
-    }
-
-    /// Env `e` starts a new episode.
-    fn restart(&mut self, e: usize) {
-        self.cursors[e] = self.rng.random_range(0..self.set.rows());
-    }
 }
 
 /// The trained parameters: the selected part of A, and F̂_S when aligning.
@@ -552,14 +474,10 @@ pub fn train(
             .map(|_| crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng))
             .collect::<Result<Vec<_>, _>>()?;
         laps.lap("lead-in");
-        let mut walk = align
-            .filter(|_| cfg.residuals == Residuals::RolloutsAndUpdates)
-            .map(|set| ResidualWalk::new(set, cfg.n_envs, seed, round));
         let (mut diff_sum, mut finished, mut successes, mut crashes) = (0.0f64, 0usize, 0usize, 0usize);
         for _ in 0..cfg.rollout_steps {
             let obs: Vec<f32> = envs.iter().flat_map(|e| e.observation().iter().copied()).collect();
-            let residual = walk.as_mut().map(|w| w.step(&student));
-            let student_actions = student.approximate_actions(obs.clone(), residual.as_ref());
+            let student_actions = student.approximate_actions(obs.clone());
             for (e, env) in envs.iter_mut().enumerate() {
                 let row = &obs[e * obs_dim..(e + 1) * obs_dim];
                 let a_t = teacher.action(row);
@@ -573,9 +491,6 @@ pub fn train(
                     successes += usize::from(stats.success(model.cfg.task.success_distance_m));
                     crashes += usize::from(stats.done.is_some_and(evpilot_sim::DoneReason::is_crash));
                     laps.lap("rollout");
-                    if let Some(w) = walk.as_mut() {
-                        w.restart(e);
-                    }
                     *env = crate::lead_in::start_episode(model, &mut teacher, lead_in, &mut rng)?;
                     laps.lap("lead-in");
                 }
@@ -805,20 +720,6 @@ mod tests {
         let a = rows[0];
         assert!((a.online_loss - a.action_mse).abs() < 0.25 * a.action_mse, "{a:?}");
         assert!(rows[0].align_loss > 0.0);
-        // The encoder's residuals: in the updates only, the rollouts fly the clean student (nothing
-        // moves at a zero rate, and the walk draws from its own generator, so bit for bit); in the
-        // rollouts too, they fly another student, whose difference the shifted updates measure.
-        let round_with = |residuals, out: &str| {
-            let cfg = OnlineConfig { residuals, ..cfg.clone() };
-            let mut rows = Vec::new();
-            train(&model, &teacher, &offline, Some(&set), &cfg, 1, &dir.join(out), false, &mut |r| rows.push(*r))
-                .unwrap();
-            rows[0]
-        };
-        assert_eq!(round_with(Residuals::Updates, "u").action_mse, a.action_mse);
-        let r = round_with(Residuals::RolloutsAndUpdates, "r");
-        assert_ne!(r.action_mse, a.action_mse);
-        assert!((r.online_loss - r.action_mse).abs() < 0.25 * r.action_mse, "{r:?}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 
@@ -859,73 +760,6 @@ mod tests {
         assert!(close(got[0], want_online) && close(got[1], want_online), "{got:?} vs {want_online}");
         assert!(close(got[2], want_align), "{got:?} vs {want_align}");
         std::fs::remove_dir_all(dir).unwrap();
-    }
-
-    #[test]
-    fn residuals_shift_the_online_features_by_an_offline_rows_encoder_error() {
-        let dir = tmp("residuals");
-        let (model, _, offline, set) = setup(&dir);
-        let student = Student::from_checkpoint(&Checkpoint::load(&offline).unwrap(), &offline, Device::Cpu).unwrap();
-        let obs_dim = model.obs_dim();
-        let mut buffer = Buffer { obs_dim, capacity: 1000, ..Default::default() };
-        for (row, a) in set.obs.chunks_exact(obs_dim).zip(set.action.chunks_exact(4)).skip(3) {
-            buffer.push(row, &[a[1], a[0], a[3], a[2]]);
-        }
-        let cfg = OnlineConfig {
-            batch_size: 24,
-            align_batch: 10,
-            residuals: Residuals::Updates,
-            ..tiny(1, Trainable::VectorFusion, true)
-        };
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let (online, _) = losses(&student, &buffer, Some(&set), &cfg, &mut rng.clone());
-        let clean = OnlineConfig { residuals: Residuals::Off, ..cfg.clone() };
-        let (clean, _) = losses(&student, &buffer, Some(&set), &clean, &mut rng.clone());
-
-        // Reference: online row i shifted by h_S − F̂_S(o′) of alignment row i mod 10, row by row.
-        let nets = &student.nets;
-        let online_rows: Vec<usize> = (0..24).map(|_| rng.random_range(0..buffer.rows())).collect();
-        let align_rows: Vec<usize> = (0..10).map(|_| rng.random_range(0..set.rows())).collect();
-        let d = set.h_s.len() / set.rows();
-        let mut sum = 0.0;
-        for (i, &r) in online_rows.iter().enumerate() {
-            let o = student.obs_tensor(buffer.obs[r * obs_dim..(r + 1) * obs_dim].to_vec());
-            let a = align_rows[i % 10];
-            let o_off = student.obs_tensor(set.obs[a * obs_dim..(a + 1) * obs_dim].to_vec());
-            let h_s = Tensor::from_slice(&set.h_s[a * d..(a + 1) * d]).view([1, d as i64]);
-            let h = nets.approx.forward(&o) + h_s - nets.approx.forward(&o_off);
-            let a_t = Tensor::from_slice(&buffer.action[r * 4..(r + 1) * 4]).view([1, 4]);
-            sum += (nets.decoder.forward(&h, &o) - a_t).square().sum(Kind::Float).double_value(&[]);
-        }
-        let want = sum / (24.0 * 4.0);
-        let got = online.double_value(&[]);
-        assert!((got - want).abs() <= 1e-5 * want, "{got} vs {want}");
-        assert!((clean.double_value(&[]) - want).abs() > 1e-3 * want, "the residuals moved nothing");
-
-        // The rollouts' walk: each env's residual is its row's h_S − F̂_S(o′), then the next row's.
-        let mut walk = ResidualWalk::new(&set, 3, 9, 0);
-        let start = walk.cursors.clone();
-        let first = walk.step(&student);
-        let second = walk.step(&student);
-        for (e, &c) in start.iter().enumerate() {
-            // At the set's last row the walk jumps to a random one.
-            let next = (c + 1 < set.rows()).then_some((&second, c + 1));
-            for (r, row) in std::iter::once((&first, c)).chain(next) {
-                let o_off = student.obs_tensor(set.obs[row * obs_dim..(row + 1) * obs_dim].to_vec());
-                let want =
-                    Tensor::from_slice(&set.h_s[row * d..(row + 1) * d]) - nets.approx.forward(&o_off).view([-1]);
-                let gap = (r.get(e as i64) - want).abs().max().double_value(&[]);
-                assert!(gap < 1e-6, "env {e} row {row}: {gap}");
-            }
-        }
-        std::fs::remove_dir_all(dir).unwrap();
-    }
-
-    #[test]
-    fn residuals_without_the_alignment_rows_are_an_error_naming_the_field() {
-        let cfg = OnlineConfig { offline_align: false, residuals: Residuals::Updates, ..OnlineConfig::default() };
-        let err = cfg.validate().unwrap_err().to_string();
-        assert!(err.contains("online.residuals"), "{err}");
     }
 
     #[test]

@@ -93,15 +93,12 @@ impl Student {
         Tensor::from_slice(&rows).view([b, self.shapes.obs_dim as i64]).to_device(self.nets.vs.device())
     }
 
-    /// The approximate student's actions A(F̂_S(o) + r, o) for the observation rows `obs` (`obs_dim`
-    /// values each), 4 per row: the policy the online stage rolls out and trains, no events needed;
-    /// `residual` is r, one feature row per observation row (`None`: 0).
-    pub fn approximate_actions(&self, obs: Vec<f32>, residual: Option<&Tensor>) -> Vec<f32> {
+    /// The approximate student's actions A(F̂_S(o), o) for the observation rows `obs` (`obs_dim`
+    /// values each), 4 per row: the policy the online stage rolls out and trains, no events needed.
+    pub fn approximate_actions(&self, obs: Vec<f32>) -> Vec<f32> {
         tch::no_grad(|| {
             let o = self.obs_tensor(obs);
-            let h = self.nets.approx.forward(&o);
-            let h = residual.map_or_else(|| h.shallow_clone(), |r| &h + r);
-            crate::mlp::tensor_to_vec(&self.nets.decoder.forward(&h, &o))
+            crate::mlp::tensor_to_vec(&self.nets.decoder.forward(&self.nets.approx.forward(&o), &o))
         })
     }
 
