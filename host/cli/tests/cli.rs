@@ -232,6 +232,11 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     table.insert("dagger".into(), dagger.into());
     let eval: toml::Table = toml::from_str("heldout_forests_per_density = 1\n").unwrap();
     table.insert("eval".into(), eval.into());
+    // The encoder at width 0.25: on these 12×16 event stacks and two-sequence batches the last stages
+    // run at 1×1, and at the preset's width 0.75 the first update without real data overflows its
+    // gradient (the norm is 3·10⁴ already at 0.25, about 2 on the preset's own data).
+    let student = table.get_mut("student").and_then(|s| s.as_table_mut()).unwrap();
+    student.insert("width_mult".into(), 0.25.into());
     let path = dir.join(format!("tiny{updates}.toml"));
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     path

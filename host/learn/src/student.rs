@@ -573,8 +573,9 @@ mod tests {
         let (out, params) = shapes(&cfg, 48, 64);
         assert_eq!(out, [vec![2, 64], vec![2, 4], vec![2, 64], vec![2, 24], vec![2, 10]]);
         let (_, paper) = shapes(&StudentConfig::default(), 48, 64);
-        assert!(params * 10 < paper, "quick {params} vs paper {paper} parameters");
-        assert_eq!(cfg.stage_specs().iter().map(|s| s.3).collect::<Vec<_>>(), [8, 8, 16, 24, 32]);
+        // Width 0.75, depth 0.34 and 5 of B0's 7 stages: 0.77 M against the paper's 5.0 M parameters.
+        assert!(params * 6 < paper, "quick {params} vs paper {paper} parameters");
+        assert_eq!(cfg.stage_specs().iter().map(|s| s.3).collect::<Vec<_>>(), [16, 24, 32, 64, 88]);
         let blocks = cfg.blocks();
         let grus: Vec<(&str, &str)> =
             blocks.iter().filter_map(|b| Some((b.name.as_str(), b.gru.as_deref()?))).collect();
