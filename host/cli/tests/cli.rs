@@ -234,7 +234,7 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     table.insert("eval".into(), eval.into());
     // The encoder at width 0.25: on these 12×16 event stacks and two-sequence batches the last stages
     // run at 1×1, and at the preset's width 0.75 the first update without real data overflows its
-    // gradient (the norm is 3·10⁴ already at 0.25, about 2 on the preset's own data).
+    // gradient (at 0.25 its norm is 5·10¹², with real data 3·10⁴; about 2 on the preset's own data).
     let student = table.get_mut("student").and_then(|s| s.as_table_mut()).unwrap();
     student.insert("width_mult".into(), 0.25.into());
     let path = dir.join(format!("tiny{updates}.toml"));
