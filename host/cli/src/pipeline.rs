@@ -77,6 +77,15 @@ impl PipelineConfig {
         cfg.dagger.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.fc.validate().with_context(|| format!("validating config {}", path.display()))?;
         cfg.eval.validate().with_context(|| format!("validating config {}", path.display()))?;
+        let stack = cfg.sim.camera.spec(cfg.sim.dynamics.control_dt_s);
+        for (field, batch) in [
+            ("offline.batch_sequences", cfg.offline.batch_sequences),
+            ("dagger.batch_sequences", cfg.dagger.batch_sequences),
+        ] {
+            cfg.student
+                .check_batch_norm(field, batch, stack.height(), stack.width())
+                .with_context(|| format!("validating config {}", path.display()))?;
+        }
         Ok(cfg)
     }
 

@@ -55,6 +55,14 @@ fn bad_config_values_give_an_error_naming_the_field() {
     let o = evpilot(&["sim", "--config", bad.to_str().unwrap()], &d);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("tree_densty_per_m2"));
+
+    // 48×36 px at the default downsampling of 3: 12×16 event stacks, 1×1 at the encoder's end.
+    let small = "name = \"x\"\nseed = 1\n[sim.camera]\nwidth_px = 48\nheight_px = 36\n[offline]\nbatch_sequences = 2\n";
+    std::fs::write(&bad, small).unwrap();
+    let o = evpilot(&["sim", "--config", bad.to_str().unwrap()], &d);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("offline.batch_sequences = 2") && err.contains("(1×1 on 12×16 event stacks)"), "{err}");
     std::fs::remove_dir_all(&d).unwrap();
 }
 
@@ -218,7 +226,7 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
         toml::from_str("source = \"synthetic\"\n[dataset]\nn_envs = 1\nsteps_per_env = 6\nshard_steps = 3\n").unwrap();
     table.insert("real".into(), real.into());
     let offline: toml::Table = toml::from_str(
-        "iterations = 3\nbatch_sequences = 2\nbptt_steps = 2\nburn_in_steps = 1\nholdout_fraction = 0.25\n\
+        "iterations = 3\nbatch_sequences = 8\nbptt_steps = 2\nburn_in_steps = 1\nholdout_fraction = 0.25\n\
          eval_every = 2\ncheckpoint_every = 1\neval_lanes = 2\n",
     )
     .unwrap();
@@ -228,13 +236,12 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     )
     .unwrap();
     table.insert("online".into(), online.into());
-    let dagger: toml::Table = toml::from_str("batch_sequences = 2\nbptt_steps = 2\nburn_in_steps = 1\n").unwrap();
+    let dagger: toml::Table = toml::from_str("batch_sequences = 8\nbptt_steps = 2\nburn_in_steps = 1\n").unwrap();
     table.insert("dagger".into(), dagger.into());
     let eval: toml::Table = toml::from_str("heldout_forests_per_density = 1\n").unwrap();
     table.insert("eval".into(), eval.into());
-    // The encoder at width 0.25: on these 12×16 event stacks and two-sequence batches the last stages
-    // run at 1×1, and at the preset's width 0.75 the first update without real data overflows its
-    // gradient (at 0.25 its norm is 5·10¹², with real data 3·10⁴; about 2 on the preset's own data).
+    // On these 12×16 event stacks the encoder's last stages run at 1×1, so batches of 8 sequences are
+    // the fewest its batch norm takes (`MIN_BATCH_NORM_VALUES`); width 0.25 keeps the test quick.
     let student = table.get_mut("student").and_then(|s| s.as_table_mut()).unwrap();
     student.insert("width_mult".into(), 0.25.into());
     let path = dir.join(format!("tiny{updates}.toml"));

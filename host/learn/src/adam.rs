@@ -4,6 +4,8 @@
 
 use tch::{Kind, Tensor};
 
+use crate::error::LearnError;
+
 /// Adam state for a list of parameters.
 #[derive(Debug)]
 pub struct Adam {
@@ -46,23 +48,28 @@ impl Adam {
         }
     }
 
-    /// Scales the gradients so their global L2 norm is at most `max_norm`; returns the norm before.
-    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
-        let total: f64 = tch::no_grad(|| {
-            let sums: Vec<Tensor> = self
-                .params
+    /// Scales the gradients so their global L2 norm is at most `max_norm`; returns the norm before,
+    /// or, when a gradient holds NaN or ±inf, an error naming the first such parameter (in name
+    /// order) and leaves the gradients as they are: the caller must not take the step.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> Result<f64, LearnError> {
+        let (names, sums): (Vec<&str>, Vec<Tensor>) = tch::no_grad(|| {
+            self.params
                 .iter()
-                .map(|(_, p)| p.grad())
-                .filter(Tensor::defined)
-                .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double))
-                .collect();
-            if sums.is_empty() {
-                return 0.0;
-            }
-            // One read for all of them, summed in parameter order.
-            Vec::<f64>::try_from(&Tensor::stack(&sums, 0)).expect("double sums read as f64").iter().sum()
+                .map(|(name, p)| (name.as_str(), p.grad()))
+                .filter(|(_, g)| g.defined())
+                .map(|(name, g)| (name, g.pow_tensor_scalar(2).sum(Kind::Double)))
+                .unzip()
         });
-        let norm = total.sqrt();
+        // One read for all of them, summed in parameter order.
+        let sums = if sums.is_empty() {
+            Vec::new()
+        } else {
+            Vec::<f64>::try_from(&Tensor::stack(&sums, 0)).expect("double sums read as f64")
+        };
+        if let Some(k) = sums.iter().position(|s| !s.is_finite()) {
+            return Err(LearnError::NonFiniteGradient { step: self.steps + 1, param: names[k].to_owned() });
+        }
+        let norm = sums.iter().sum::<f64>().sqrt();
         if norm > max_norm {
             let scale = max_norm / (norm + 1e-6);
             tch::no_grad(|| {
@@ -74,7 +81,7 @@ impl Adam {
                 }
             });
         }
-        norm
+        Ok(norm)
     }
 
     /// One Adam step with learning rate `lr` (bias-corrected); parameters without a gradient are
@@ -225,9 +232,26 @@ mod tests {
         let mut adam = Adam::new(vec![("a".into(), a.shallow_clone()), ("b".into(), b.shallow_clone())], 1e-8);
         // Gradients: d/da (3·Σa) = 3, d/db (4b) = 4 → norm sqrt(9 + 9 + 16).
         (a.sum(Kind::Float) * 3.0 + b.sum(Kind::Float) * 4.0).backward();
-        let before = adam.clip_grad_norm(1.0);
+        let before = adam.clip_grad_norm(1.0).unwrap();
         assert!((before - 34f64.sqrt()).abs() < 1e-5);
-        let after = adam.clip_grad_norm(1e9);
+        let after = adam.clip_grad_norm(1e9).unwrap();
         assert!((after - 1.0).abs() < 1e-4, "{after}");
+    }
+
+    #[test]
+    fn a_non_finite_gradient_is_an_error_naming_its_parameter_and_leaves_the_gradients() {
+        let a = Tensor::from_slice(&[1.0f32, 0.0]).set_requires_grad(true);
+        let b = Tensor::from_slice(&[4.0f32]).set_requires_grad(true);
+        let c = Tensor::from_slice(&[-1.0f32]).set_requires_grad(true);
+        let named = [("a", &a), ("b", &b), ("c", &c)].map(|(n, t)| (n.to_owned(), t.shallow_clone()));
+        let mut adam = Adam::new(named.into(), 1e-8);
+        adam.steps = 6;
+        // d/da Σ√a is 1/(2√a): +inf at a = 0; b's gradient is finite, c's (√ of a negative) NaN.
+        (a.sqrt().sum(Kind::Float) + b.sqrt().sum(Kind::Float) + c.sqrt().sum(Kind::Float)).backward();
+        let err = adam.clip_grad_norm(1.0).unwrap_err();
+        assert!(matches!(&err, LearnError::NonFiniteGradient { step: 7, param } if param == "a"), "{err}");
+        assert!(err.to_string().contains("`a`"), "{err}");
+        assert_eq!(Vec::<f32>::try_from(&b.grad()).unwrap(), [0.25], "a finite gradient was scaled");
+        assert!(Vec::<f32>::try_from(&c.grad()).unwrap()[0].is_nan());
     }
 }

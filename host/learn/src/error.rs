@@ -69,6 +69,36 @@ pub enum LearnError {
         /// The allowed range.
         allowed: &'static str,
     },
+    /// Training batches too small for the encoder's batch norm on these event stacks.
+    #[error(
+        "{field} = {batch} gives the encoder's batch norm {batch} × {}×{} values per channel at its smallest \
+         feature map ({}×{} on {}×{} event stacks), fewer than {min}: its gradients blow up; raise {field} or the \
+         camera resolution",
+        map[0], map[1], map[0], map[1], stack[0], stack[1]
+    )]
+    BatchNormValues {
+        /// The config field that sets the batch.
+        field: &'static str,
+        /// Sequences per batch.
+        batch: usize,
+        /// The smallest feature map, height × width.
+        map: [usize; 2],
+        /// The event stack, height × width.
+        stack: [usize; 2],
+        /// The fewest values allowed.
+        min: usize,
+    },
+    /// A parameter's gradient holds NaN or ±inf; the optimiser step was not taken.
+    #[error(
+        "training diverged at optimiser step {step}: the gradient of `{param}` is not finite \
+         (the first such parameter in name order)"
+    )]
+    NonFiniteGradient {
+        /// The optimiser step that was not taken (1 = the first).
+        step: i64,
+        /// The parameter's name in the var store.
+        param: String,
+    },
     /// Training produced a non-finite loss or weight.
     #[error("training diverged at update {update}: {what} is not finite")]
     Diverged {

@@ -365,7 +365,7 @@ fn real_update(
     let loss = loss / cfg.bptt_steps as f64;
     opt.zero_grad();
     (&loss * cfg.weights.aux_real).backward();
-    opt.clip_grad_norm(cfg.max_grad_norm);
+    opt.clip_grad_norm(cfg.max_grad_norm)?;
     opt.step(lr);
     Ok(loss.double_value(&[]))
 }
@@ -416,7 +416,7 @@ pub(crate) fn sim_update(
     let total = &bc * w.bc + &aux * w.aux_sim + &feat * w.feature + &act * w.approx_action;
     opt.zero_grad();
     total.backward();
-    let norm = opt.clip_grad_norm(cfg.max_grad_norm);
+    let norm = opt.clip_grad_norm(cfg.max_grad_norm)?;
     opt.step(lr);
     Ok([bc.double_value(&[]), aux.double_value(&[]), feat.double_value(&[]), act.double_value(&[]), norm])
 }

@@ -513,7 +513,7 @@ pub fn train(
             }
             adam.zero_grad();
             total.backward();
-            adam.clip_grad_norm(cfg.max_grad_norm);
+            adam.clip_grad_norm(cfg.max_grad_norm)?;
             adam.step(cfg.lr.lr(round));
         }
         laps.lap("update");

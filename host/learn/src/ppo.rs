@@ -593,7 +593,7 @@ impl Ppo {
                 }
                 self.adam.zero_grad();
                 loss.backward();
-                self.adam.clip_grad_norm(self.cfg.max_grad_norm);
+                self.adam.clip_grad_norm(self.cfg.max_grad_norm)?;
                 self.adam.step(lr);
                 tch::no_grad(|| {
                     stats.approx_kl = ((&ratio - 1.0) - &log_ratio).mean(Kind::Float).double_value(&[]);

@@ -33,6 +33,15 @@ pub const B0_STAGES: [(usize, usize, usize, usize, usize); 7] = [
 /// Output channels of B0's stem (3×3, stride 2).
 pub const B0_STEM: usize = 32;
 
+/// Stride of B0's stem convolution.
+const B0_STEM_STRIDE: usize = 2;
+
+/// Fewest values per channel the encoder's batch norm may normalise over in a training batch (batch
+/// lanes × the smallest map's pixels): at 2 every normalised output is ±1, and where the two values
+/// nearly coincide its gradient grows as 1/√ε, ×300 per layer (the first offline update of 12×16
+/// stacks in two-sequence batches reached a gradient norm of 5·10¹² and overflowed at width 0.75).
+pub const MIN_BATCH_NORM_VALUES: usize = 8;
+
 /// Which state values the action decoder sees besides command and previous action (the paper's
 /// ablation levels).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -191,6 +200,36 @@ impl StudentConfig {
             }
         }
         blocks
+    }
+
+    /// Height and width of the encoder's smallest feature map on `height × width` event stacks: the
+    /// stem and every strided depthwise convolution (padding k / 2) halve them, rounding up.
+    pub fn smallest_map(&self, height: usize, width: usize) -> [usize; 2] {
+        let strides = std::iter::once(B0_STEM_STRIDE).chain(self.blocks().into_iter().map(|b| b.stride));
+        strides.fold([height, width], |[h, w], s| [h.div_ceil(s), w.div_ceil(s)])
+    }
+
+    /// Checks that training batches of `batch` sequences give the encoder's batch norm at least
+    /// [`MIN_BATCH_NORM_VALUES`] values per channel on `height × width` event stacks; the error names
+    /// `field`, the config field that sets `batch`.
+    pub fn check_batch_norm(
+        &self,
+        field: &'static str,
+        batch: usize,
+        height: usize,
+        width: usize,
+    ) -> Result<(), crate::LearnError> {
+        let map = self.smallest_map(height, width);
+        if batch * map[0] * map[1] >= MIN_BATCH_NORM_VALUES {
+            return Ok(());
+        }
+        Err(crate::LearnError::BatchNormValues {
+            field,
+            batch,
+            map,
+            stack: [height, width],
+            min: MIN_BATCH_NORM_VALUES,
+        })
     }
 
     /// Checks ranges; errors name the field.
@@ -358,7 +397,7 @@ impl EventEncoder {
     /// Builds F_S under `p` for event stacks of `in_channels` channels.
     pub fn new(p: &nn::Path, cfg: &StudentConfig, in_channels: usize) -> Self {
         let stem_c = cfg.channels(B0_STEM);
-        let stem = ConvBn::new(&(p / "stem"), in_channels, stem_c, 3, 2, 1);
+        let stem = ConvBn::new(&(p / "stem"), in_channels, stem_c, 3, B0_STEM_STRIDE, 1);
         let specs = cfg.blocks();
         let c_in = specs.last().map_or(stem_c, |b| b.c_out);
         let blocks: Vec<(MbConv, Option<ConvGru>)> = specs
@@ -548,6 +587,30 @@ mod tests {
         let band = tch::no_grad(|| nets.aux_band.forward(&h1));
         let sim = tch::no_grad(|| nets.aux_sim.forward(&h1));
         (vec![h2.size(), a.size(), approx.size(), band.size(), sim.size()], nets.parameters())
+    }
+
+    #[test]
+    fn the_smallest_map_is_the_encoders_last_feature_map_and_bounds_the_batch() {
+        let quick = StudentConfig { width_mult: 0.25, depth_mult: 0.34, stages: 5, ..Default::default() };
+        let vs = nn::VarStore::new(Device::Cpu);
+        for (cfg, [h, w]) in
+            [(&quick, [12, 16]), (&quick, [36, 48]), (&quick, [13, 17]), (&StudentConfig::default(), [160, 213])]
+        {
+            let enc = EventEncoder::new(&vs.root(), cfg, 2);
+            let x = Tensor::zeros([1, 2, h as i64, w as i64], (Kind::Float, Device::Cpu));
+            let out = tch::no_grad(|| {
+                let x = enc.stem.forward_t(&x, false);
+                enc.blocks.iter().fold(x, |x, (block, _)| block.forward_t(&x, false))
+            });
+            let want = cfg.smallest_map(h, w);
+            assert_eq!(out.size()[2..], [want[0] as i64, want[1] as i64], "{h}×{w}");
+        }
+        assert_eq!(quick.smallest_map(12, 16), [1, 1]);
+        let err = quick.check_batch_norm("offline.batch_sequences", 2, 12, 16).unwrap_err().to_string();
+        assert!(err.contains("offline.batch_sequences = 2") && err.contains("1×1") && err.contains("12×16"), "{err}");
+        quick.check_batch_norm("offline.batch_sequences", MIN_BATCH_NORM_VALUES, 12, 16).unwrap();
+        quick.check_batch_norm("dagger.batch_sequences", 1, 36, 48).unwrap();
+        assert!(quick.check_batch_norm("dagger.batch_sequences", 1, 24, 32).is_err());
     }
 
     #[test]
