@@ -71,10 +71,10 @@ pub enum LearnError {
     },
     /// Training batches too small for the encoder's batch norm on these event stacks.
     #[error(
-        "{field} = {batch} gives the encoder's batch norm {batch} × {}×{} values per channel at its smallest \
-         feature map ({}×{} on {}×{} event stacks), fewer than {min}: its gradients blow up; raise {field} or the \
-         camera resolution",
-        map[0], map[1], map[0], map[1], stack[0], stack[1]
+        "{field} = {batch} leaves the encoder's batch norm {} values per channel at its smallest feature map \
+         ({}×{} on {}×{} event stacks), fewer than {min}: its gradients blow up; raise {field} or the camera \
+         resolution",
+        batch * map[0] * map[1], map[0], map[1], stack[0], stack[1]
     )]
     BatchNormValues {
         /// The config field that sets the batch.
