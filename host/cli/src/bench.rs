@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Result;
-use clap::Args;
+use clap::{Args, ValueEnum};
+use evpilot_sim::controller::HoverAndGo;
 use evpilot_sim::dynamics::{Ctbr, QuadState};
 use evpilot_sim::math::{F64x4, LANES, Real, Vec3};
 use evpilot_sim::{EnvModel, Scenario, VecEnv, distance_map};
@@ -28,39 +29,95 @@ pub struct BenchSimArgs {
     /// Timed control steps per measurement (after 20 warm-up steps).
     #[arg(long, default_value_t = 200)]
     pub steps: usize,
+    /// How the envs are flown.
+    #[arg(long, value_enum, default_value_t = Pattern::Wobble)]
+    pub pattern: Pattern,
 }
 
-/// A deterministic action pattern: hover plus small per-env wobbles, so envs fly, drift and reset.
-fn actions(model: &EnvModel, n: usize, step: usize) -> Vec<f32> {
-    let hover = model.hover_action();
-    (0..n)
-        .flat_map(|i| {
-            let ph = 0.05 * step as f32 + 0.37 * i as f32;
-            [hover[0] + 0.05 * ph.sin(), 0.1 * (1.3 * ph).sin(), 0.1 * (0.7 * ph).cos(), 0.05 * ph.cos()]
-        })
-        .collect()
+/// The actions the benchmark flies.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Pattern {
+    /// Hover plus small per-env wobbles: the envs drift, crash and reset (as early in training).
+    Wobble,
+    /// The scripted hover-and-go controller flies each env's command (as a trained policy does,
+    /// at the configured speeds), steering around trees.
+    HoverAndGo,
+}
+
+/// The actions of every env for the next step into `out` (`n × 4`), computed before the step is timed.
+fn actions(pattern: Pattern, env: &VecEnv, step: usize, out: &mut Vec<f32>) {
+    let model = env.model();
+    out.clear();
+    for i in 0..env.n_envs() {
+        let a = match pattern {
+            Pattern::Wobble => {
+                let hover = model.hover_action();
+                let ph = 0.05 * step as f32 + 0.37 * i as f32;
+                [hover[0] + 0.05 * ph.sin(), 0.1 * (1.3 * ph).sin(), 0.1 * (0.7 * ph).cos(), 0.05 * ph.cos()]
+            }
+            Pattern::HoverAndGo => {
+                let (quad, st) = (env.quad(i), env.env_state(i));
+                let sc = &st.scenario;
+                let t_s = f64::from(st.stats.steps) * model.quad.control_dt_s;
+                let target_height_m = sc.start_pos_world_m[2];
+                HoverAndGo::default().action(
+                    model,
+                    &quad,
+                    sc.command_world_mps,
+                    &st.distance_map_m,
+                    target_height_m,
+                    t_s,
+                )
+            }
+        };
+        out.extend_from_slice(&a);
+    }
 }
 
 fn rate(env_steps: usize, secs: f64) -> f64 {
     env_steps as f64 / secs
 }
 
-/// Env-steps per second of a [`VecEnv`] on `threads` threads, and the episodes that ended meanwhile.
-fn time_vec_env(model: &EnvModel, n: usize, steps: usize, threads: usize, bar: &ProgressBar) -> Result<(f64, usize)> {
+/// What one timed run of a [`VecEnv`] measured.
+struct VecEnvRun {
+    /// Env-steps per second (the steps alone, not the action computation).
+    env_steps_per_s: f64,
+    /// Episodes that ended.
+    resets: usize,
+    /// Refills of the envs' cached nearby trees from the grid.
+    nearby_refills: u64,
+}
+
+/// Times `steps` steps of a [`VecEnv`] of `n` envs flown by `pattern` on `threads` threads.
+fn time_vec_env(
+    model: &EnvModel,
+    n: usize,
+    steps: usize,
+    threads: usize,
+    pattern: Pattern,
+    bar: &ProgressBar,
+) -> Result<VecEnvRun> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-    let pattern: Vec<Vec<f32>> = (0..steps + 20).map(|s| actions(model, n, s)).collect();
-    pool.install(|| -> Result<(f64, usize)> {
+    pool.install(|| -> Result<VecEnvRun> {
         let mut env = VecEnv::new(model.clone(), n, 1);
-        for a in &pattern[..20] {
-            env.step(a)?;
+        let mut a = Vec::with_capacity(4 * n);
+        for step in 0..20 {
+            actions(pattern, &env, step, &mut a);
+            env.step(&a)?;
         }
-        let mut resets = 0;
-        let t0 = Instant::now();
-        for a in &pattern[20..] {
-            resets += env.step(a)?.dones.iter().filter(|&&d| d).count();
+        let refills = |env: &VecEnv| (0..n).map(|i| env.env_state(i).nearby_refills()).sum::<u64>();
+        let refills_before = refills(&env);
+        let (mut resets, mut stepping_s) = (0, 0.0);
+        for step in 20..20 + steps {
+            actions(pattern, &env, step, &mut a);
+            let t0 = Instant::now();
+            let view = env.step(&a)?;
+            stepping_s += t0.elapsed().as_secs_f64();
+            resets += view.dones.iter().filter(|&&d| d).count();
             bar.inc(1);
         }
-        Ok((rate(n * steps, t0.elapsed().as_secs_f64()), resets))
+        let nearby_refills = refills(&env) - refills_before;
+        Ok(VecEnvRun { env_steps_per_s: rate(n * steps, stepping_s), resets, nearby_refills })
     })
 }
 
@@ -72,8 +129,9 @@ pub fn sim(args: &BenchSimArgs) -> Result<()> {
     let (n, steps) = (args.envs, args.steps);
     let all = rayon::current_num_threads();
     let bar = ProgressBar::new((2 * steps) as u64);
-    let (one_thread, resets) = time_vec_env(&model, n, steps, 1, &bar)?;
-    let (all_threads, _) = time_vec_env(&model, n, steps, all, &bar)?;
+    let one = time_vec_env(&model, n, steps, 1, args.pattern, &bar)?;
+    let (one_thread, resets) = (one.env_steps_per_s, one.resets);
+    let all_threads = time_vec_env(&model, n, steps, all, args.pattern, &bar)?.env_steps_per_s;
     bar.finish_and_clear();
 
     // Split on one thread: dynamics alone (lanes and scalar), distance map alone (exact and ray sweep).
@@ -108,17 +166,27 @@ pub fn sim(args: &BenchSimArgs) -> Result<()> {
     let sensor = &model.cfg.sensor;
     let mut bins = vec![0.0; sensor.n_bins];
     let mut sink = 0.0;
-    let t0 = Instant::now();
-    for _ in 0..steps {
-        for i in 0..n {
-            let q = env.quad(i);
-            let h = q.att_world_body.heading_rad();
-            let o =
-                model.sensor.scan(&env.env_state(i).scenario.forest, q.pos_world_m.x, q.pos_world_m.y, h, &mut bins)?;
-            sink += bins[0] + o.proximity_sum;
+    // As the step scans: from each env's cached nearby trees; and, for reference, from the forest's grid.
+    let time_scans = |cached: bool, bins: &mut [f64]| -> anyhow::Result<(f64, f64)> {
+        let mut sink = 0.0;
+        let t0 = Instant::now();
+        for _ in 0..steps {
+            for i in 0..n {
+                let (q, st) = (env.quad(i), env.env_state(i));
+                let (p, h) = (q.pos_world_m, q.att_world_body.heading_xy());
+                let o = if cached {
+                    model.sensor.scan_trees_towards(st.nearby_trees(), p.x, p.y, h, bins)?
+                } else {
+                    model.sensor.scan_towards(&st.scenario.forest, p.x, p.y, h, bins)?
+                };
+                sink += bins[0] + o.proximity_sum;
+            }
         }
-    }
-    let scan_s = t0.elapsed().as_secs_f64();
+        Ok((t0.elapsed().as_secs_f64(), sink))
+    };
+    let (scan_s, sink_cached) = time_scans(true, &mut bins)?;
+    let (scan_grid_s, sink_grid) = time_scans(false, &mut bins)?;
+    sink += sink_cached + sink_grid;
     let sweep_envs = n.min(64);
     let t0 = Instant::now();
     for i in 0..sweep_envs {
@@ -149,7 +217,10 @@ pub fn sim(args: &BenchSimArgs) -> Result<()> {
     std::hint::black_box(sink);
 
     let ns = |secs: f64| 1e9 * secs / (n * steps) as f64;
-    println!("evpilot bench sim: {n} envs, {steps} steps, {} bins, max range {} m", sensor.n_bins, sensor.max_range_m);
+    println!(
+        "evpilot bench sim: {n} envs, {steps} steps, {} bins, max range {} m, pattern {:?}",
+        sensor.n_bins, sensor.max_range_m, args.pattern
+    );
     println!("  vec env step, 1 thread:   {:>12.0} env-steps/s", one_thread);
     println!(
         "  vec env step, {all} threads:  {:>12.0} env-steps/s  ({:.2}x the 1-thread reference)",
@@ -177,10 +248,17 @@ pub fn sim(args: &BenchSimArgs) -> Result<()> {
         1e9 * reset_s * resets as f64 / (n * steps) as f64
     );
     println!(
-        "  distance map: exact {:.0} ns vs 64-ray/bin sweep {:.0} ns per scan ({:.0}x)",
+        "  nearby-tree cache: {:.1} refills from the grid per 1000 env-steps ({:.1} of them at episode starts)",
+        1000.0 * one.nearby_refills as f64 / (n * steps) as f64,
+        1000.0 * resets as f64 / (n * steps) as f64
+    );
+    println!(
+        "  distance map: exact {:.0} ns vs 64-ray/bin sweep {:.0} ns per scan ({:.0}x); from the grid {:.0} ns ({:.2}x)",
         ns(scan_s),
         1e9 * sweep_per_scan_s,
-        1e9 * sweep_per_scan_s / ns(scan_s)
+        1e9 * sweep_per_scan_s / ns(scan_s),
+        ns(scan_grid_s),
+        scan_grid_s / scan_s
     );
     Ok(())
 }

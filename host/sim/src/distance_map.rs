@@ -39,7 +39,8 @@ use thiserror::Error;
 
 use crate::config::SensorConfig;
 use crate::fast_math;
-use crate::forest::Forest;
+use crate::forest::{Forest, Tree};
+use crate::nearby::BoxXy;
 
 /// Largest supported `n_bins` (as allowed by config validation); the edge table lives inline.
 pub const MAX_BINS: usize = 64;
@@ -156,9 +157,8 @@ impl DistanceSensor {
     }
 
     /// [`DistanceSensor::scan`] with the heading given as the unit vector `heading_xy` = (cos, sin) of
-    /// the yaw, as the simulator has it from the attitude without trigonometry.
-    /// (bin 0 leftmost, see the module docs) and returns the field-of-view obstacle summary.
-    /// Visits only the trees near the sensor; allocates nothing.
+    /// the yaw, as the simulator has it from the attitude without trigonometry. Visits only the grid
+    /// cells near the field of view; allocates nothing.
     pub fn scan_towards(
         &self,
         forest: &Forest,
@@ -167,33 +167,72 @@ impl DistanceSensor {
         heading_xy: [f64; 2],
         out_bins_m: &mut [f64],
     ) -> Result<FovObstacles, DistanceMapError> {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { self.scan_towards_avx2(forest, x_m, y_m, heading_xy, out_bins_m) };
-        }
-        self.scan_towards_lanes(forest, x_m, y_m, heading_xy, out_bins_m)
+        let sector_m = self.max_range_m + forest.max_tree_radius_m();
+        let (min_xy_m, max_xy_m) = self.fov_box(x_m, y_m, heading_xy[0], heading_xy[1], sector_m);
+        self.scan_rows(forest.tree_rows_in_box(min_xy_m, max_xy_m), x_m, y_m, heading_xy, out_bins_m)
     }
 
-    /// [`DistanceSensor::scan_towards_lanes`] compiled for AVX2 (the same IEEE operations: no FMA).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn scan_towards_avx2(
+    /// [`DistanceSensor::scan_towards`] over the given trees instead of a forest's grid: the same
+    /// result, bit for bit, when `trees` holds every tree of the forest whose centre lies in
+    /// [`DistanceSensor::tree_centre_box`], in the grid's storage order (as a
+    /// [`crate::nearby::NearbyTrees`] keeps them); the other trees are filtered out exactly.
+    pub fn scan_trees_towards(
         &self,
-        forest: &Forest,
+        trees: &[Tree],
         x_m: f64,
         y_m: f64,
         heading_xy: [f64; 2],
         out_bins_m: &mut [f64],
     ) -> Result<FovObstacles, DistanceMapError> {
-        self.scan_towards_lanes(forest, x_m, y_m, heading_xy, out_bins_m)
+        self.scan_rows(std::iter::once(trees), x_m, y_m, heading_xy, out_bins_m)
     }
 
-    /// The body of [`DistanceSensor::scan_towards`], inlined into each instruction-set variant.
+    /// A box (world, m) holding the centre of every tree of radius at most `max_tree_radius_m` that a
+    /// scan from `(x_m, y_m)` towards `heading_xy` can see or count: the box of the field-of-view
+    /// sector of radius `max_range_m` + that radius, grown by it.
+    pub fn tree_centre_box(&self, x_m: f64, y_m: f64, heading_xy: [f64; 2], max_tree_radius_m: f64) -> BoxXy {
+        let sector_m = self.max_range_m + max_tree_radius_m;
+        let (min_m, max_m) = self.fov_box(x_m, y_m, heading_xy[0], heading_xy[1], sector_m);
+        BoxXy { min_m, max_m }.grown(max_tree_radius_m)
+    }
+
+    /// Runs the scan over `rows` of candidate trees, compiled for AVX2 where the CPU has it.
     #[inline(always)]
-    fn scan_towards_lanes(
+    fn scan_rows<'t>(
         &self,
-        forest: &Forest,
+        rows: impl Iterator<Item = &'t [Tree]>,
+        x_m: f64,
+        y_m: f64,
+        heading_xy: [f64; 2],
+        out_bins_m: &mut [f64],
+    ) -> Result<FovObstacles, DistanceMapError> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { self.scan_rows_avx2(rows, x_m, y_m, heading_xy, out_bins_m) };
+        }
+        self.scan_rows_lanes(rows, x_m, y_m, heading_xy, out_bins_m)
+    }
+
+    /// [`DistanceSensor::scan_rows_lanes`] compiled for AVX2 (the same IEEE operations: no FMA).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn scan_rows_avx2<'t>(
+        &self,
+        rows: impl Iterator<Item = &'t [Tree]>,
+        x_m: f64,
+        y_m: f64,
+        heading_xy: [f64; 2],
+        out_bins_m: &mut [f64],
+    ) -> Result<FovObstacles, DistanceMapError> {
+        self.scan_rows_lanes(rows, x_m, y_m, heading_xy, out_bins_m)
+    }
+
+    /// The body of [`DistanceSensor::scan_rows`], inlined into each instruction-set variant.
+    #[inline(always)]
+    fn scan_rows_lanes<'t>(
+        &self,
+        rows: impl Iterator<Item = &'t [Tree]>,
         x_m: f64,
         y_m: f64,
         heading_xy: [f64; 2],
@@ -212,11 +251,7 @@ impl DistanceSensor {
         // without data-dependent branches (`&`, `|` do not short-circuit); pass 2 lowers the bins.
         let mut batch = [Candidate::default(); BATCH];
         let mut len = 0;
-        // A kept tree's centre lies within one radius of a field-of-view point at most `max_range_m`
-        // + its radius from the sensor: in the box of that larger sector, grown by the grid.
-        let sector_m = max_range_m + forest.max_tree_radius_m();
-        let (min_xy_m, max_xy_m) = self.fov_box(x_m, y_m, cos_h, sin_h, sector_m);
-        for row in forest.tree_rows_in_box(min_xy_m, max_xy_m) {
+        for row in rows {
             for tree in row {
                 // Tree centre in the heading frame: c[0] forward, c[1] to the left.
                 let (dx_m, dy_m) = (tree.x_m - x_m, tree.y_m - y_m);

@@ -3,7 +3,8 @@
 //!
 //! A control step applies the action through the shared [`evpilot_core::ActionScaling`], advances the
 //! dynamics, then [`EnvModel::finish_step`] checks collisions along the step's path, scans the distance
-//! map, computes the six reward terms, updates episode statistics and writes the next observation.
+//! map (both from the env's cache of nearby trees, [`crate::nearby::NearbyTrees`]), computes the six
+//! reward terms, updates episode statistics and writes the next observation.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -12,12 +13,17 @@ use crate::config::SimConfig;
 use crate::distance_map::{DistanceSensor, FovObstacles};
 use crate::dynamics::{Ctbr, QuadModel, QuadState};
 use crate::error::{ConfigError, SimError};
-use crate::forest::Forest;
+use crate::forest::{self, Forest, Tree};
 use crate::math::Vec3;
+use crate::nearby::NearbyTrees;
 use crate::observation;
 use crate::policy::Policy;
 use crate::reward::{self, RewardInput, RewardTerms};
 use crate::trajectory::Sample;
+
+/// How far (m) the box of cached trees reaches beyond what a step needs, so that the next steps' boxes
+/// still lie inside it: a quadrotor at 10 m/s moves 0.2 m per control step.
+const NEARBY_MARGIN_M: f64 = 1.0;
 
 /// Immutable environment model: the configuration and the quadrotor model built from it.
 #[derive(Clone, Debug)]
@@ -165,6 +171,21 @@ pub struct EnvState {
     pub stats: EpisodeStats,
     /// Distance map of the last step, m.
     pub distance_map_m: Vec<f64>,
+    /// The trees near the quadrotor, which the step's collision test and distance map read.
+    nearby: NearbyTrees,
+}
+
+impl EnvState {
+    /// The trees cached near the quadrotor (a superset of those the last step looked at).
+    pub fn nearby_trees(&self) -> &[Tree] {
+        self.nearby.trees()
+    }
+
+    /// How many times this env refilled its cache of nearby trees from the forest's grid (once per
+    /// episode start, then whenever the quadrotor's surroundings leave the cached box).
+    pub fn nearby_refills(&self) -> u64 {
+        self.nearby.refills()
+    }
 }
 
 /// Result of one step of one environment.
@@ -206,6 +227,7 @@ impl EnvModel {
             prev_action: [0.0; 4],
             stats: EpisodeStats::default(),
             distance_map_m: vec![0.0; self.cfg.sensor.n_bins],
+            nearby: NearbyTrees::default(),
         };
         let quad = self.restart(&mut st);
         (quad, st)
@@ -218,7 +240,11 @@ impl EnvModel {
         st.prev_action = self.hover_action();
         st.stats = EpisodeStats::default();
         st.distance_map_m.resize(self.cfg.sensor.n_bins, 0.0);
-        self.scan(&quad, quad.att_world_body.heading_xy(), st);
+        st.nearby.clear();
+        let p = [quad.pos_world_m.x, quad.pos_world_m.y, quad.pos_world_m.z];
+        let heading_xy = quad.att_world_body.heading_xy();
+        let trees = self.trees_near(&mut st.nearby, &st.scenario.forest, p, p, heading_xy);
+        self.scan(trees, &quad, heading_xy, &mut st.distance_map_m);
         quad
     }
 
@@ -234,11 +260,34 @@ impl EnvModel {
         Ok(Ctbr { thrust_mps2: f64::from(c.thrust_mps2), rate_body_rad_s: Vec3::splat(c.rate_rad_s.map(f64::from)) })
     }
 
-    /// Scans the distance map of `quad` into `st.distance_map_m`; the buffer always has `n_bins` bins
-    /// (made by [`EnvModel::begin`]), so the scan cannot fail and a failure would be a bug here.
-    fn scan(&self, quad: &QuadState<f64>, heading_xy: [f64; 2], st: &mut EnvState) -> FovObstacles {
+    /// The env's cached trees for a step on `p0 → p1` (world, m) ending with heading `heading_xy`:
+    /// a superset of the trees its collision test and its distance map at `p1` can touch.
+    fn trees_near<'n>(
+        &self,
+        nearby: &'n mut NearbyTrees,
+        forest: &Forest,
+        p0: [f64; 3],
+        p1: [f64; 3],
+        heading_xy: [f64; 2],
+    ) -> &'n [Tree] {
+        let max_tree_radius_m = forest.max_tree_radius_m();
+        let path = forest::sweep_box(p0, p1, self.quad.collision_radius_m + max_tree_radius_m);
+        let view = self.sensor.tree_centre_box(p1[0], p1[1], heading_xy, max_tree_radius_m);
+        nearby.covering(forest, path.union(view), NEARBY_MARGIN_M)
+    }
+
+    /// Scans the distance map of `quad` from `trees` (the env's [`NearbyTrees`]) into `distance_map_m`;
+    /// the buffer always has `n_bins` bins (made by [`EnvModel::begin`]), so the scan cannot fail and a
+    /// failure would be a bug here.
+    fn scan(
+        &self,
+        trees: &[Tree],
+        quad: &QuadState<f64>,
+        heading_xy: [f64; 2],
+        distance_map_m: &mut [f64],
+    ) -> FovObstacles {
         let p = quad.pos_world_m;
-        match self.sensor.scan_towards(&st.scenario.forest, p.x, p.y, heading_xy, &mut st.distance_map_m) {
+        match self.sensor.scan_trees_towards(trees, p.x, p.y, heading_xy, distance_map_m) {
             Ok(o) => o,
             Err(e) => unreachable!("distance-map buffer sized by EnvModel::begin: {e}"),
         }
@@ -273,23 +322,21 @@ impl EnvModel {
         let p = quad.pos_world_m;
         let r = self.quad.collision_radius_m;
         let [sx, sy] = c.world.size_m;
+        let (p0, p1) = ([prev_pos_world_m.x, prev_pos_world_m.y, prev_pos_world_m.z], [p.x, p.y, p.z]);
+        let heading_xy = quad.att_world_body.heading_xy();
+        let trees = self.trees_near(&mut st.nearby, &st.scenario.forest, p0, p1, heading_xy);
         let crash = if p.z < r {
             Some(DoneReason::Ground)
         } else if p.z > c.world.ceiling_m - r {
             Some(DoneReason::Ceiling)
         } else if p.x < r || p.y < r || p.x > sx - r || p.y > sy - r {
             Some(DoneReason::Wall)
-        } else if st.scenario.forest.sweep_hits_tree(
-            [prev_pos_world_m.x, prev_pos_world_m.y, prev_pos_world_m.z],
-            [p.x, p.y, p.z],
-            r,
-        ) {
+        } else if forest::sweep_hits(trees, p0, p1, r) {
             Some(DoneReason::Tree)
         } else {
             None
         };
-        let heading_xy = quad.att_world_body.heading_xy();
-        let obstacles = self.scan(quad, heading_xy, st);
+        let obstacles = self.scan(trees, quad, heading_xy, &mut st.distance_map_m);
 
         let v = quad.vel_world_mps;
         let terms = reward::compute(

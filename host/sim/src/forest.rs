@@ -12,6 +12,7 @@ use rand::Rng;
 use rand_distr::{Distribution, Poisson};
 
 use crate::config::WorldConfig;
+use crate::nearby::BoxXy;
 
 /// Upper bound on the number of grid cells; a finer `grid_cell_m` is coarsened to respect it.
 const MAX_CELLS: usize = 1 << 20;
@@ -141,20 +142,31 @@ impl Forest {
     /// a tree: whether the distance from some tree axis to the segment's horizontal projection is less
     /// than the tree radius plus `radius_m`. Exact (no sampling along the segment); heights are ignored.
     pub fn sweep_hits_tree(&self, p0: [f64; 3], p1: [f64; 3], radius_m: f64) -> bool {
-        let [ax_m, ay_m] = [p0[0], p0[1]];
-        let [sx_m, sy_m] = [p1[0] - ax_m, p1[1] - ay_m];
-        let len_sq_m2 = sx_m * sx_m + sy_m * sy_m;
-        let min_xy_m = [ax_m.min(p1[0]) - radius_m, ay_m.min(p1[1]) - radius_m];
-        let max_xy_m = [ax_m.max(p1[0]) + radius_m, ay_m.max(p1[1]) + radius_m];
-        self.tree_rows_in_box(min_xy_m, max_xy_m).flatten().any(|tree| {
-            let (cx_m, cy_m) = (tree.x_m - ax_m, tree.y_m - ay_m);
-            // Parameter of the point of the segment closest to the axis, clamped to the segment.
-            let s = if len_sq_m2 > 0.0 { ((cx_m * sx_m + cy_m * sy_m) / len_sq_m2).clamp(0.0, 1.0) } else { 0.0 };
-            let (ex_m, ey_m) = (cx_m - s * sx_m, cy_m - s * sy_m);
-            let reach_m = tree.radius_m + radius_m;
-            ex_m * ex_m + ey_m * ey_m < reach_m * reach_m
-        })
+        let path = sweep_box(p0, p1, radius_m);
+        sweep_hits(self.tree_rows_in_box(path.min_m, path.max_m).flatten(), p0, p1, radius_m)
     }
+}
+
+/// The box (world, m) swept by the horizontal disc of radius `radius_m` moving on `p0 → p1`: a tree
+/// of radius `r` can touch the sphere only if its centre lies in this box grown by `r`.
+pub fn sweep_box(p0: [f64; 3], p1: [f64; 3], radius_m: f64) -> BoxXy {
+    BoxXy { min_m: [p0[0].min(p1[0]), p0[1].min(p1[1])], max_m: [p0[0].max(p1[0]), p0[1].max(p1[1])] }.grown(radius_m)
+}
+
+/// [`Forest::sweep_hits_tree`] over the given trees (which must include every tree whose centre lies
+/// in [`sweep_box`] grown by its radius, e.g. the trees of a [`crate::nearby::NearbyTrees`]).
+pub fn sweep_hits<'t>(trees: impl IntoIterator<Item = &'t Tree>, p0: [f64; 3], p1: [f64; 3], radius_m: f64) -> bool {
+    let [ax_m, ay_m] = [p0[0], p0[1]];
+    let [sx_m, sy_m] = [p1[0] - ax_m, p1[1] - ay_m];
+    let len_sq_m2 = sx_m * sx_m + sy_m * sy_m;
+    trees.into_iter().any(|tree| {
+        let (cx_m, cy_m) = (tree.x_m - ax_m, tree.y_m - ay_m);
+        // Parameter of the point of the segment closest to the axis, clamped to the segment.
+        let s = if len_sq_m2 > 0.0 { ((cx_m * sx_m + cy_m * sy_m) / len_sq_m2).clamp(0.0, 1.0) } else { 0.0 };
+        let (ex_m, ey_m) = (cx_m - s * sx_m, cy_m - s * sy_m);
+        let reach_m = tree.radius_m + radius_m;
+        ex_m * ex_m + ey_m * ey_m < reach_m * reach_m
+    })
 }
 
 /// Uniform grid in CSR layout: the trees of cell `c = iy · nx + ix` are

@@ -17,6 +17,7 @@ pub mod events;
 pub mod fast_math;
 pub mod forest;
 pub mod math;
+pub mod nearby;
 pub mod observation;
 pub mod plot;
 pub mod policy;
