@@ -325,6 +325,14 @@ mod tests {
             "online settings leave offline alone"
         );
         assert_ne!(h(&quick, StageDeps::ONLINE), h(&changed, StageDeps::ONLINE));
+        // The online loss weights: at their default out of the resolved config (older stages keep
+        // their hashes), set they are in it, read back and hashed.
+        assert!(!quick.resolved_toml().unwrap().contains("[online.weights]"));
+        let mut weighted = quick.clone();
+        weighted.online.weights.feature = 3.0;
+        let back: PipelineConfig = toml::from_str(&weighted.resolved_toml().unwrap()).unwrap();
+        assert_eq!(back.online.weights, weighted.online.weights);
+        assert_ne!(h(&quick, StageDeps::ONLINE), h(&weighted, StageDeps::ONLINE));
         changed.offline.iterations += 1;
         assert_ne!(h(&quick, StageDeps::OFFLINE), h(&changed, StageDeps::OFFLINE));
         assert_eq!(h(&quick, StageDeps::DATASET), h(&changed, StageDeps::DATASET));

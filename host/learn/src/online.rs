@@ -16,8 +16,9 @@
 //! (`trainable`, the paper's Table 2) on batches of the aggregated online data through the frozen
 //! F̂_S: MSE(A(F̂_S(o), o), a_T). With `offline_align`, every step adds the offline alignment update on
 //! a batch of offline rows with their precomputed h_S: MSE(A(h_S, o), a_T) + MSE(A(F̂_S(o), o), a_T) +
-//! L1(F̂_S(o), h_S), which also trains F̂_S. The event encoder and every unselected parameter stay
-//! bit-identical.
+//! L1(F̂_S(o), h_S), which also trains F̂_S. Each term has a weight (`[online.weights]`, all 1 by
+//! default); zero weights on both F̂_S terms freeze F̂_S. The event encoder and every unselected
+//! parameter stay bit-identical.
 //!
 //! Files in the output directory: `last.safetensors` (resume point: student, Adam, aggregated data,
 //! counters), `student.safetensors` (the fine-tuned student), `log.csv`, `curve.svg`/`.png`.
@@ -98,6 +99,37 @@ impl Sampling {
     }
 }
 
+/// Weights of the online update's loss terms, each a batch mean (see [`losses`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineWeights {
+    /// MSE(A(F̂_S(o), o), a_T) on online rows.
+    pub online: f64,
+    /// MSE(A(h_S, o), a_T) on offline rows (the alignment's event term).
+    pub align_event: f64,
+    /// MSE(A(F̂_S(o), o), a_T) on offline rows (trains F̂_S too).
+    pub align_approx: f64,
+    /// L1(F̂_S(o), h_S) on offline rows (feature consistency; trains only F̂_S).
+    pub feature: f64,
+}
+
+impl Default for OnlineWeights {
+    fn default() -> Self {
+        Self { online: 1.0, align_event: 1.0, align_approx: 1.0, feature: 1.0 }
+    }
+}
+
+impl OnlineWeights {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// Whether the alignment update trains F̂_S (zero weights on both of its F̂_S terms freeze it).
+    fn trains_approx(&self) -> bool {
+        self.align_approx > 0.0 || self.feature > 0.0
+    }
+}
+
 /// The `[online]` section of a run config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -128,6 +160,10 @@ pub struct OnlineConfig {
     pub buffer_capacity: usize,
     /// Adaptive sampling.
     pub sampling: Sampling,
+    /// Loss weights; left out of the resolved config at their default, which reproduces the update
+    /// from before they existed bit for bit, so that its stages keep their config hash.
+    #[serde(skip_serializing_if = "OnlineWeights::is_default")]
+    pub weights: OnlineWeights,
 }
 
 impl Default for OnlineConfig {
@@ -146,6 +182,7 @@ impl Default for OnlineConfig {
             align_batch: 512,
             buffer_capacity: 500_000,
             sampling: Sampling::default(),
+            weights: OnlineWeights::default(),
         }
     }
 }
@@ -176,6 +213,11 @@ impl OnlineConfig {
         }
         if !(self.max_grad_norm.is_finite() && self.max_grad_norm > 0.0) {
             return bad("online.max_grad_norm", self.max_grad_norm.to_string(), "> 0");
+        }
+        let w = &self.weights;
+        let terms = [w.online, w.align_event, w.align_approx, w.feature];
+        if terms.iter().any(|v| !(v.is_finite() && *v >= 0.0)) || w.online + w.align_event + w.align_approx == 0.0 {
+            return bad("online.weights", format!("{w:?}"), "finite, ≥ 0, some action term > 0");
         }
         Ok(())
     }
@@ -334,18 +376,18 @@ fn tensor(data: Vec<f32>, dim: usize) -> Tensor {
     Tensor::from_slice(&data).view([n, dim as i64])
 }
 
-/// One update's losses on a batch drawn with `rng`: the online loss MSE(A(F̂_S(o), o), a_T) on
-/// `batch_size` buffer rows (F̂_S frozen) and, with `align`, the alignment loss on `align_batch`
-/// offline rows, MSE(A(h_S, o), a_T) + MSE(A(F̂_S(o), o), a_T) + L1(F̂_S(o), h_S). A runs once over
-/// all three sets of rows (online, offline with h_S, offline with F̂_S), and F̂_S once per set of
-/// observations: fewer, larger LibTorch calls than one per term.
+/// One update's loss terms, unweighted, on a batch drawn with `rng`: the online loss
+/// MSE(A(F̂_S(o), o), a_T) on `batch_size` buffer rows (F̂_S frozen) and, with `align`, the
+/// alignment terms on `align_batch` offline rows, [MSE(A(h_S, o), a_T), MSE(A(F̂_S(o), o), a_T),
+/// L1(F̂_S(o), h_S)]. A runs once over all three sets of rows (online, offline with h_S, offline
+/// with F̂_S), and F̂_S once per set of observations: fewer, larger LibTorch calls than one per term.
 fn losses(
     student: &Student,
     buffer: &Buffer,
     align: Option<&AlignSet>,
     cfg: &OnlineConfig,
     rng: &mut ChaCha8Rng,
-) -> (Tensor, Option<Tensor>) {
+) -> (Tensor, Option<[Tensor; 3]>) {
     let (nets, obs_dim) = (&student.nets, buffer.obs_dim);
     let rows: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..buffer.rows())).collect();
     let o = student.obs_tensor(pick(&buffer.obs, obs_dim, &rows));
@@ -364,13 +406,13 @@ fn losses(
         nets.decoder.forward(&Tensor::cat(&[&h_approx, &h_s, &h_off], 0), &Tensor::cat(&[&o, &o_off, &o_off], 0));
     let sq = (actions - Tensor::cat(&[&a_t, &a_off, &a_off], 0)).square();
     let (n, m) = (cfg.batch_size as i64, cfg.align_batch as i64);
-    let online = sq.narrow(0, 0, n).mean(Kind::Float);
-    // The two offline terms have `m` rows each: their mean over the `2m` rows, doubled, is their sum.
-    let align = sq.narrow(0, n, 2 * m).mean(Kind::Float) * 2.0 + (&h_off - &h_s).abs().mean(Kind::Float);
-    (online, Some(align))
+    let mean = |start, len| sq.narrow(0, start, len).mean(Kind::Float);
+    let align = [mean(n, m), mean(n + m, m), (&h_off - &h_s).abs().mean(Kind::Float)];
+    (mean(0, n), Some(align))
 }
 
-/// The trained parameters: the selected part of A, and F̂_S when aligning.
+/// The trained parameters: the selected part of A, and F̂_S when aligning with a weight on one of
+/// its terms.
 fn trained_params(student: &Student, cfg: &OnlineConfig) -> Vec<(String, Tensor)> {
     let mut v: Vec<(String, Tensor)> = student
         .nets
@@ -378,7 +420,8 @@ fn trained_params(student: &Student, cfg: &OnlineConfig) -> Vec<(String, Tensor)
         .variables()
         .into_iter()
         .filter(|(n, t)| {
-            t.requires_grad() && (cfg.trainable.selects(n) || (cfg.offline_align && n.starts_with("approx.")))
+            let approx = cfg.offline_align && cfg.weights.trains_approx() && n.starts_with("approx.");
+            t.requires_grad() && (cfg.trainable.selects(n) || approx)
         })
         .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
@@ -503,13 +546,15 @@ pub fn train(
         laps.lap("rollout");
         let (mut online_sum, mut align_sum) = (0.0, 0.0);
         for _ in 0..cfg.updates_per_round {
-            let (online, align_loss) = losses(&student, &buffer, align, cfg, &mut rng);
+            let (online, align_terms) = losses(&student, &buffer, align, cfg, &mut rng);
             online_sum += online.double_value(&[]);
-            // `online` moves here (a shallow clone would share storage with the in-place `+=`).
-            let mut total = online;
-            if let Some(loss) = align_loss {
-                align_sum += loss.double_value(&[]);
-                total += loss;
+            let w = &cfg.weights;
+            let mut total = online * w.online;
+            if let Some(terms) = align_terms {
+                for (term, weight) in terms.into_iter().zip([w.align_event, w.align_approx, w.feature]) {
+                    align_sum += term.double_value(&[]);
+                    total += term * weight;
+                }
             }
             adam.zero_grad();
             total.backward();
@@ -671,18 +716,23 @@ mod tests {
     fn only_the_selected_parameters_change_and_resuming_is_exact() {
         let dir = tmp("frozen");
         let (model, teacher, offline, set) = setup(&dir);
-        for (trainable, align) in [(Trainable::VectorFusion, true), (Trainable::LastLayer, false)] {
+        let frozen_approx = OnlineWeights { align_approx: 0.0, feature: 0.0, ..OnlineWeights::default() };
+        for (trainable, align, weights) in [
+            (Trainable::VectorFusion, true, OnlineWeights::default()),
+            (Trainable::LastLayer, false, OnlineWeights::default()),
+            (Trainable::Decoder, true, frozen_approx),
+        ] {
             let out = dir.join(format!("{trainable:?}-{align}"));
-            train(&model, &teacher, &offline, Some(&set), &tiny(3, trainable, align), 1, &out, false, &mut |_| ())
-                .unwrap();
+            let cfg = OnlineConfig { weights, ..tiny(3, trainable, align) };
+            train(&model, &teacher, &offline, Some(&set), &cfg, 1, &out, false, &mut |_| ()).unwrap();
             let moved = changed(&offline, &out.join("student.safetensors"));
-            assert!(!moved.is_empty());
+            let approx_trained = align && weights.trains_approx();
             for name in &moved {
-                let ok = trainable.selects(name) || (align && name.starts_with("approx."));
-                assert!(ok, "{trainable:?} (align {align}) changed {name}");
+                let ok = trainable.selects(name) || (approx_trained && name.starts_with("approx."));
+                assert!(ok, "{trainable:?} (align {align}, {weights:?}) changed {name}");
             }
             assert!(moved.iter().any(|n| n.starts_with("decoder.")), "{moved:?}");
-            assert_eq!(moved.iter().any(|n| n.starts_with("approx.")), align, "{moved:?}");
+            assert_eq!(moved.iter().any(|n| n.starts_with("approx.")), approx_trained, "{moved:?}");
         }
         // 2 rounds, then resume to 3 = 3 straight.
         let (straight, resumed) = (dir.join("VectorFusion-true"), dir.join("resumed"));
@@ -756,10 +806,23 @@ mod tests {
             + (&h - &h_s).abs().mean(Kind::Float).double_value(&[]);
 
         let close = |got: f64, want: f64| (got - want).abs() <= 1e-5 * want.abs() && want > 0.0;
-        let got = [online.double_value(&[]), alone.double_value(&[]), align.unwrap().double_value(&[])];
+        let align: f64 = align.unwrap().iter().map(|t| t.double_value(&[])).sum();
+        let got = [online.double_value(&[]), alone.double_value(&[]), align];
         assert!(close(got[0], want_online) && close(got[1], want_online), "{got:?} vs {want_online}");
         assert!(close(got[2], want_align), "{got:?} vs {want_align}");
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn bad_loss_weights_are_errors_naming_the_field() {
+        let no_action = OnlineWeights { online: 0.0, align_event: 0.0, align_approx: 0.0, feature: 1.0 };
+        let negative = OnlineWeights { feature: -1.0, ..OnlineWeights::default() };
+        for weights in [no_action, negative, OnlineWeights { online: f64::NAN, ..OnlineWeights::default() }] {
+            let err = OnlineConfig { weights, ..OnlineConfig::default() }.validate().unwrap_err().to_string();
+            assert!(err.contains("online.weights"), "{err}");
+        }
+        let frozen = OnlineWeights { align_approx: 0.0, feature: 0.0, ..OnlineWeights::default() };
+        assert!(OnlineConfig { weights: frozen, ..OnlineConfig::default() }.validate().is_ok());
     }
 
     #[test]
