@@ -216,8 +216,9 @@ impl OnlineConfig {
         }
         let w = &self.weights;
         let terms = [w.online, w.align_event, w.align_approx, w.feature];
-        if terms.iter().any(|v| !(v.is_finite() && *v >= 0.0)) || w.online + w.align_event + w.align_approx == 0.0 {
-            return bad("online.weights", format!("{w:?}"), "finite, ≥ 0, some action term > 0");
+        let align_action = if self.offline_align { w.align_event + w.align_approx } else { 0.0 };
+        if terms.iter().any(|v| !(v.is_finite() && *v >= 0.0)) || w.online + align_action == 0.0 {
+            return bad("online.weights", format!("{w:?}"), "finite, ≥ 0, an action term in use > 0");
         }
         Ok(())
     }
@@ -821,6 +822,13 @@ mod tests {
             let err = OnlineConfig { weights, ..OnlineConfig::default() }.validate().unwrap_err().to_string();
             assert!(err.contains("online.weights"), "{err}");
         }
+        let alignment_only = OnlineWeights { online: 0.0, ..OnlineWeights::default() };
+        let err = OnlineConfig { weights: alignment_only, offline_align: false, ..OnlineConfig::default() }
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("online.weights"), "without alignment the online term is the only one: {err}");
+        assert!(OnlineConfig { weights: alignment_only, ..OnlineConfig::default() }.validate().is_ok());
         let frozen = OnlineWeights { align_approx: 0.0, feature: 0.0, ..OnlineWeights::default() };
         assert!(OnlineConfig { weights: frozen, ..OnlineConfig::default() }.validate().is_ok());
     }
