@@ -61,6 +61,9 @@ pub struct DaggerArgs {
     /// `<stage>-seed<N>/`.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Continue from the last round checkpoint of an interrupted run instead of starting over.
+    #[arg(long)]
+    pub resume: bool,
     /// Train again even when the stage's output exists for the same config hash.
     #[arg(long)]
     pub force: bool,
@@ -70,18 +73,20 @@ pub struct DaggerArgs {
 pub fn run(args: &DaggerArgs) -> Result<()> {
     let cfg = PipelineConfig::load(&args.config)?;
     let run_dir = args.runs_dir.join(&cfg.name);
-    let (dir, s) = dagger_stage(&cfg, &run_dir, args.from, args.seed, args.force)?;
+    let (dir, s) = dagger_stage(&cfg, &run_dir, args.from, args.seed, args.resume, args.force)?;
     print!("{}", s.lines());
     println!("student: {}", dagger::student_path(&dir).display());
     Ok(())
 }
 
-/// Trains and evaluates the baseline unless done for the config hash; `seed` replaces the config's.
+/// Trains and evaluates the baseline unless done for the config hash; `seed` replaces the config's;
+/// with `resume`, an interrupted run of the same config continues from its last round.
 pub fn dagger_stage(
     cfg: &PipelineConfig,
     run_dir: &Path,
     from: DaggerStart,
     seed: Option<u64>,
+    resume: bool,
     force: bool,
 ) -> Result<(PathBuf, OnlineTraining)> {
     let name = &crate::online_cmd::seeded_name(from.stage().to_owned(), seed);
@@ -99,6 +104,8 @@ pub fn dagger_stage(
         &format!("{name} {{bar:30}} {{pos}}/{{len}} rounds [{{elapsed}} < {{eta}}] {{msg}}"),
     );
     let frames_before = frames_rendered();
+    let key = cfg.stage_hash_without(StageDeps::DAGGER, |c| c.online.rounds = 0)?;
+    let resume = stage.start(resume, &key, cfg.online.rounds)?;
     let student = off.student;
     let out = dagger::train(
         &model,
@@ -109,6 +116,7 @@ pub fn dagger_stage(
         &cfg.dagger,
         seed.unwrap_or(cfg.seed),
         &stage.dir,
+        resume,
         &mut |r| {
             bar.set_position(r.round as u64 + 1);
             bar.set_message(format!("share {:.2} action MSE {:.4} loss {:.4}", r.share, r.action_mse, r.online_loss));

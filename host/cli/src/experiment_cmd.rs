@@ -128,7 +128,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let (online_dir, approx) = online_stage(&cfg, &run_dir, base, true, force)?;
     let mut baselines = Vec::new();
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
-        let (dir, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?;
+        let (dir, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, true, force)?;
         baselines.push((from, s, stage_of(&dir)));
     }
     // The ablation students on the held-out forests, besides the main job's (`held`).

@@ -87,7 +87,7 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<Vec<
     let mut baselines = Vec::new();
     let mut baseline_dirs = Vec::new();
     for from in [DaggerStart::Offline, DaggerStart::Scratch] {
-        let (dir, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, force)?;
+        let (dir, s) = crate::dagger_cmd::dagger_stage(&cfg, &run_dir, from, None, true, force)?;
         baseline_dirs.push((from, dir));
         methods.push(Method {
             stage: from.stage(),

@@ -1,4 +1,4 @@
-//! Checkpoints as safetensors files: named f32/f64 tensors plus string metadata, written atomically
+//! Checkpoints as safetensors files: named f32/f64/u16 tensors plus string metadata, written atomically
 //! (temporary file, then rename) so a crash never leaves a half-written checkpoint. Python opens them
 //! with `safetensors.numpy.load_file`.
 
@@ -16,6 +16,8 @@ pub enum Data {
     F32(Vec<f32>),
     /// 64-bit floats (statistics that must round-trip exactly).
     F64(Vec<f64>),
+    /// 16-bit unsigned integers (event counts).
+    U16(Vec<u16>),
 }
 
 /// A tensor: shape and row-major data.
@@ -47,6 +49,11 @@ impl Checkpoint {
         self.tensors.insert(name.into(), Entry { shape: vec![data.len()], data: Data::F64(data) });
     }
 
+    /// Adds a u16 tensor.
+    pub fn put_u16(&mut self, name: impl Into<String>, data: Vec<u16>) {
+        self.tensors.insert(name.into(), Entry { shape: vec![data.len()], data: Data::U16(data) });
+    }
+
     /// Data of an f32 tensor.
     pub fn f32s(&self, name: &str) -> Result<Vec<f32>, LearnError> {
         match self.tensors.get(name).map(|e| &e.data) {
@@ -60,6 +67,14 @@ impl Checkpoint {
         match self.tensors.get(name).map(|e| &e.data) {
             Some(Data::F64(v)) => Ok(v.clone()),
             _ => Err(LearnError::MissingTensor(format!("{name} (f64)"))),
+        }
+    }
+
+    /// Data of a u16 tensor.
+    pub fn u16s(&self, name: &str) -> Result<Vec<u16>, LearnError> {
+        match self.tensors.get(name).map(|e| &e.data) {
+            Some(Data::U16(v)) => Ok(v.clone()),
+            _ => Err(LearnError::MissingTensor(format!("{name} (u16)"))),
         }
     }
 
@@ -110,6 +125,7 @@ impl Checkpoint {
                 let b = match &e.data {
                     Data::F32(v) => (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
                     Data::F64(v) => (Dtype::F64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                    Data::U16(v) => (Dtype::U16, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
                 };
                 (k, b)
             })
@@ -171,7 +187,10 @@ impl Checkpoint {
                 Dtype::F64 => {
                     Data::F64(raw.chunks_exact(8).map(|c| f64::from_le_bytes(core::array::from_fn(|i| c[i]))).collect())
                 }
-                other => return Err(bad(format!("tensor `{name}` has dtype {other:?}; only F32 and F64 are used"))),
+                Dtype::U16 => Data::U16(raw.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect()),
+                other => {
+                    return Err(bad(format!("tensor `{name}` has dtype {other:?}; only F32, F64 and U16 are used")));
+                }
             };
             tensors.insert(name, Entry { shape: view.shape().to_vec(), data });
         }
@@ -207,6 +226,7 @@ mod tests {
         let mut c = Checkpoint::default();
         c.put_f32("w", vec![2, 3], vec![1.0, -2.5, 3.25, f32::MIN_POSITIVE, 0.0, 7.0]);
         c.put_f64("mean", vec![0.1, 1.0 / 3.0]);
+        c.put_u16("counts", vec![0, 1, 300, u16::MAX]);
         c.metadata.insert("format".into(), "test".into());
         c.save(&path).unwrap();
         let back = Checkpoint::load(&path).unwrap();

@@ -6,8 +6,10 @@
 //! offline trainer's update, `[dagger]` sizes). "DAgger" starts from freshly initialised networks,
 //! "BC+DAgger" from the offline student; both use the offline student's observation normalisation.
 //!
-//! Files in the output directory: `student.safetensors`, `log.csv` (the online log's columns; the
-//! loss is the BC loss, `align_loss` is 0), `curve.svg`/`.png`.
+//! Files in the output directory: `last.safetensors` (resume point after every round: student, Adam,
+//! the aggregated rows with their event stacks — about 250 MB at 20,000 rows of the quick preset's
+//! camera —, counters; [`crate::round_state`]), `student.safetensors`, `log.csv` (the online log's
+//! columns; the loss is the BC loss, `align_loss` is 0), `curve.svg`/`.png`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -21,10 +23,12 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
 use crate::adam::Adam;
+use crate::checkpoint::Checkpoint;
 use crate::error::LearnError;
 use crate::offline::{LossWeights, OfflineConfig};
 use crate::online::{OnlineConfig, RoundRow};
 use crate::phases::{Laps, Phases};
+use crate::round_state::RoundState;
 use crate::sequences::{EventSequences, SimLabels};
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
@@ -139,12 +143,13 @@ fn aggregate(buffer: &mut EventSequences, ep: EventSequences, cap: usize) {
 pub struct DaggerOutcome {
     /// The trained event student.
     pub student: Student,
-    /// Wall time of the stage, s.
+    /// Wall time of the stage (over resumes), s.
     pub wall_s: f64,
     /// Environment steps flown (each one rendered).
     pub env_steps: u64,
-    /// Wall time per phase: `lead-in`, `rollout`, `render` (events, each episode's first frame
-    /// included), `update`, `files` (log line, and at the end the student and the curve).
+    /// This process's wall time per phase: `lead-in`, `rollout`, `render` (events, each episode's
+    /// first frame included), `update`, `files` (log line, checkpoint, and at the end the student and
+    /// the curve).
     pub phases: Phases,
 }
 
@@ -153,9 +158,47 @@ pub fn student_path(dir: &Path) -> PathBuf {
     dir.join("student.safetensors")
 }
 
+/// The resume checkpoint's file in a DAgger output directory.
+pub fn last_path(dir: &Path) -> PathBuf {
+    dir.join("last.safetensors")
+}
+
+/// Adds the aggregated rows (event stacks, observations, teacher labels, episode ranges) to `c`.
+fn put_buffer(c: &mut Checkpoint, buffer: &EventSequences) {
+    let labels = buffer.sim.as_ref().expect("labelled");
+    c.put_u16("buffer.events", buffer.events.clone());
+    c.put_f32("buffer.obs", vec![labels.obs.len()], labels.obs.clone());
+    c.put_f32("buffer.action", vec![labels.action.len()], labels.action.clone());
+    let ranges = buffer.episodes.iter().flat_map(|e| [e.start as f64, e.end as f64]).collect();
+    c.put_f64("buffer.episodes", ranges);
+}
+
+/// Restores the aggregated rows of `c` (read from `path`) into `buffer` (empty, shaped as the student's).
+fn take_buffer(c: &Checkpoint, path: &Path, buffer: &mut EventSequences) -> Result<(), LearnError> {
+    buffer.events = c.u16s("buffer.events")?;
+    let stack_len = buffer.stack_len();
+    let labels = buffer.sim.as_mut().expect("labelled");
+    labels.obs = c.f32s("buffer.obs")?;
+    labels.action = c.f32s("buffer.action")?;
+    let ranges = c.f64s("buffer.episodes")?;
+    buffer.episodes = ranges.chunks_exact(2).map(|r| r[0] as usize..r[1] as usize).collect();
+    let rows = buffer.episodes.last().map_or(0, |e| e.end);
+    let consistent = buffer.events.len() == rows * stack_len
+        && labels.obs.len() == rows * labels.obs_dim
+        && labels.action.len() == rows * 4;
+    if !consistent {
+        return Err(LearnError::Checkpoint {
+            path: path.to_path_buf(),
+            why: format!("the aggregated rows do not match their {rows} episode rows"),
+        });
+    }
+    Ok(())
+}
+
 /// Runs a DAgger baseline from `start` with the budget of `online` (rounds, envs, steps, updates,
 /// sampling, learning rate) and the windows of `cfg`, writing into `dir`. `offline_student` gives
 /// the initial weights ([`Start::Offline`]) or only the observation normalisation ([`Start::Scratch`]).
+/// With `resume`, continues from `last.safetensors` when there is one.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     model: &EnvModel,
@@ -166,16 +209,20 @@ pub fn train(
     cfg: &DaggerConfig,
     seed: u64,
     dir: &Path,
+    resume: bool,
     on_round: &mut dyn FnMut(&RoundRow),
 ) -> Result<DaggerOutcome, LearnError> {
     online.validate()?;
     cfg.validate()?;
     teacher.check_obs_dim(model.obs_dim())?;
     std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: dir.to_path_buf(), source })?;
+    let last = last_path(dir);
+    let resumed = if resume && last.exists() { Some(Checkpoint::load(&last)?) } else { None };
     let offline = Student::load(offline_student, Device::Cpu)?;
-    let student = match start {
-        Start::Offline => offline,
-        Start::Scratch => Student::new(
+    let student = match (&resumed, start) {
+        (Some(c), _) => Student::from_checkpoint(c, &last, Device::Cpu)?,
+        (None, Start::Offline) => offline,
+        (None, Start::Scratch) => Student::new(
             &offline.cfg,
             offline.shapes.clone(),
             offline.obs_norm.clone(),
@@ -215,14 +262,27 @@ pub fn train(
     };
     let mut buffer = empty.clone();
     let files_log = dir.join("log.csv");
-    let _ = std::fs::remove_file(&files_log);
+    let at = match &resumed {
+        Some(c) => {
+            let at = RoundState::restore(c, &last, &mut adam)?;
+            take_buffer(c, &last, &mut buffer)?;
+            crate::curve::truncate(&files_log, at.round)?;
+            tracing::info!(round = at.round, "resuming from {}", last.display());
+            at
+        }
+        None => {
+            let _ = std::fs::remove_file(&files_log);
+            RoundState::default()
+        }
+    };
+    drop(resumed);
+    let RoundState { round: first_round, mut env_steps, action_mse_ema: mut ema, wall_s: wall_offset_s } = at;
     let mut log = crate::curve::open_log(&files_log, crate::online::CSV_HEADER)?;
     let t0 = Instant::now();
     let mut laps = Laps::from(t0);
     let mut teacher = teacher.clone();
-    let (mut ema, mut env_steps) = (None, 0u64);
     let dev = student.nets.vs.device();
-    for round in 0..online.rounds {
+    for round in first_round..online.rounds {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(round as u64);
         let share = online.sampling.share(ema);
@@ -310,13 +370,17 @@ pub fn train(
             success_rate: successes as f64 / finished.max(1) as f64,
             crash_rate: crashes as f64 / finished.max(1) as f64,
             env_steps,
-            wall_s: t0.elapsed().as_secs_f64(),
+            wall_s: wall_offset_s + t0.elapsed().as_secs_f64(),
         };
         if !row.online_loss.is_finite() {
             return Err(LearnError::Diverged { update: round, what: "the DAgger loss" });
         }
         crate::curve::log_line(&mut log, &files_log, &row.csv())?;
         on_round(&row);
+        let at = RoundState { round: round + 1, env_steps, action_mse_ema: ema, wall_s: row.wall_s };
+        let mut c = at.checkpoint(&student, &adam);
+        put_buffer(&mut c, &buffer);
+        c.save(&last)?;
         laps.lap("files");
     }
     let path = student_path(dir);
@@ -328,7 +392,7 @@ pub fn train(
         &[("action MSE / BC loss", &["action_mse", "action_mse_ema", "online_loss"])],
     )?;
     laps.lap("files");
-    Ok(DaggerOutcome { student, wall_s: t0.elapsed().as_secs_f64(), env_steps, phases: laps.phases() })
+    Ok(DaggerOutcome { student, wall_s: wall_offset_s + t0.elapsed().as_secs_f64(), env_steps, phases: laps.phases() })
 }
 
 #[cfg(test)]
@@ -366,10 +430,11 @@ mod tests {
         assert_eq!(buffer.events[..2], [10, 0]);
     }
 
-    #[test]
-    fn bc_dagger_renders_every_step_and_trains_the_whole_event_student() {
-        let (model, teacher, _) = tiny();
-        let dir = std::env::temp_dir().join(format!("evpilot-dagger-{}", std::process::id()));
+    const DAGGER: DaggerConfig = DaggerConfig { batch_sequences: 2, bptt_steps: 2, burn_in_steps: 1, buffer_rows: 100 };
+
+    /// A tiny offline student saved in a fresh directory `evpilot-dagger-<what>-<pid>`.
+    fn offline_student(what: &str) -> (PathBuf, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("evpilot-dagger-{what}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let cfg = crate::student::tiny_config();
         let shapes = StudentShapes { events_hwc: [12, 16, 2], obs_dim: 33, band_len: 24, distance_bins: 10 };
@@ -377,8 +442,13 @@ mod tests {
         let s = Student::new(&cfg, shapes, norm, MapScales { band_m: 10.0, distance_m: 10.0 }, 1, Device::Cpu).unwrap();
         let offline = dir.join("offline.safetensors");
         s.checkpoint().save(&offline).unwrap();
-        let online = OnlineConfig {
-            rounds: 2,
+        (dir, offline)
+    }
+
+    /// A tiny online budget of `rounds` rounds.
+    fn budget(rounds: usize) -> OnlineConfig {
+        OnlineConfig {
+            rounds,
             n_envs: 2,
             rollout_steps: 8,
             lead_in_max_steps: 5,
@@ -386,13 +456,27 @@ mod tests {
             lr: Schedule::Constant { lr: 1e-2 },
             sampling: Sampling { share_min: 0.5, ..Sampling::default() },
             ..OnlineConfig::default()
-        };
-        let dagger = DaggerConfig { batch_sequences: 2, bptt_steps: 2, burn_in_steps: 1, buffer_rows: 100 };
+        }
+    }
+
+    #[test]
+    fn bc_dagger_renders_every_step_and_trains_the_whole_event_student() {
+        let (model, teacher, _) = tiny();
+        let (dir, offline) = offline_student("bc");
         let frames = evpilot_sim::render::frames_rendered();
         let mut rows = Vec::new();
-        let out = train(&model, &teacher, &offline, Start::Offline, &online, &dagger, 3, &dir.join("d"), &mut |r| {
-            rows.push(*r)
-        })
+        let out = train(
+            &model,
+            &teacher,
+            &offline,
+            Start::Offline,
+            &budget(2),
+            &DAGGER,
+            3,
+            &dir.join("d"),
+            false,
+            &mut |r| rows.push(*r),
+        )
         .unwrap();
         assert_eq!(out.env_steps, 32);
         // Two frames per rendered step (frames_per_step = 2) and one per camera start, at least.
@@ -403,6 +487,30 @@ mod tests {
         let changed = |prefix: &str| before.iter().any(|(k, v)| k.starts_with(prefix) && after.get(k) != Some(v));
         assert!(changed("encoder.") && changed("decoder."), "F_S and A both train");
         assert!(!changed("approx.") && !changed("aux_"), "nothing else does");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn resuming_is_exact() {
+        let (model, teacher, _) = tiny();
+        let (dir, offline) = offline_student("resume");
+        let run = |rounds, out: &str, resume| {
+            let mut rows = Vec::new();
+            let online = budget(rounds);
+            let d = dir.join(out);
+            train(&model, &teacher, &offline, Start::Scratch, &online, &DAGGER, 3, &d, resume, &mut |r| rows.push(*r))
+                .unwrap();
+            (rows, Checkpoint::load(&student_path(&d)).unwrap().tensors)
+        };
+        let (straight, straight_student) = run(3, "straight", false);
+        run(2, "resumed", false);
+        let (rows, resumed_student) = run(3, "resumed", true);
+        assert_eq!(rows.iter().map(|r| r.round).collect::<Vec<_>>(), [2], "only the third round was flown");
+        let timeless = |r: &RoundRow| RoundRow { wall_s: 0.0, ..*r };
+        assert_eq!(timeless(&rows[0]), timeless(&straight[2]), "the third round repeats");
+        assert!(resumed_student == straight_student, "2 rounds + 1 resumed = 3 straight, bit for bit");
+        let log = std::fs::read_to_string(dir.join("resumed/log.csv")).unwrap();
+        assert_eq!(log.lines().count(), 4, "header + 3 rounds:\n{log}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

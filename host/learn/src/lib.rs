@@ -25,6 +25,7 @@ pub mod online;
 pub mod phases;
 pub mod ppo;
 pub mod real;
+pub mod round_state;
 pub mod sequences;
 pub mod sgdr;
 pub mod student;

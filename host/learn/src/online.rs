@@ -38,6 +38,7 @@ use crate::checkpoint::Checkpoint;
 use crate::dataset::Dataset;
 use crate::error::LearnError;
 use crate::phases::{Laps, Phases};
+use crate::round_state::RoundState;
 use crate::sgdr::Schedule;
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
@@ -489,21 +490,18 @@ pub fn train(
     }
     let mut adam = Adam::new(trained, 1e-8);
     let mut buffer = Buffer { obs_dim, capacity: cfg.buffer_capacity, ..Default::default() };
-    let (mut round, mut ema, mut env_steps, wall_offset_s) = (0, None, 0u64, 0.0);
-    let wall_offset_s = if resuming {
-        adam.restore(ckpt.meta_parse(source, "adam_steps")?, |n| ckpt.f32s(n))?;
+    let resumed = if resuming {
+        let at = RoundState::restore(&ckpt, source, &mut adam)?;
         buffer.obs = ckpt.f32s("buffer.obs")?;
         buffer.action = ckpt.f32s("buffer.action")?;
-        round = ckpt.meta_parse(source, "round")?;
-        env_steps = ckpt.meta_parse(source, "env_steps")?;
-        ema = ckpt.metadata.get("action_mse_ema").and_then(|v| v.parse().ok());
-        crate::curve::truncate(&files.log, round)?;
-        tracing::info!(round, "resuming from {}", source.display());
-        ckpt.meta_parse(source, "wall_s")?
+        crate::curve::truncate(&files.log, at.round)?;
+        tracing::info!(round = at.round, "resuming from {}", source.display());
+        at
     } else {
         let _ = std::fs::remove_file(&files.log);
-        wall_offset_s
+        RoundState::default()
     };
+    let RoundState { mut round, mut env_steps, action_mse_ema: mut ema, wall_s: wall_offset_s } = resumed;
     let mut log = crate::curve::open_log(&files.log, CSV_HEADER)?;
     let t0 = Instant::now();
     let mut laps = Laps::from(t0);
@@ -583,21 +581,10 @@ pub fn train(
         crate::curve::log_line(&mut log, &files.log, &row.csv())?;
         on_round(&row);
         round += 1;
-        let mut c = student.checkpoint();
-        for (name, t) in adam.state() {
-            c.put_f32(name, t.size().iter().map(|&s| s as usize).collect(), crate::mlp::tensor_to_vec(&t));
-        }
+        let at = RoundState { round, env_steps, action_mse_ema: ema, wall_s: row.wall_s };
+        let mut c = at.checkpoint(&student, &adam);
         c.put_f32("buffer.obs", vec![buffer.obs.len()], buffer.obs.clone());
         c.put_f32("buffer.action", vec![buffer.action.len()], buffer.action.clone());
-        for (k, v) in [
-            ("round", round.to_string()),
-            ("env_steps", env_steps.to_string()),
-            ("adam_steps", adam.steps.to_string()),
-            ("action_mse_ema", new_ema.to_string()),
-            ("wall_s", row.wall_s.to_string()),
-        ] {
-            c.metadata.insert(k.into(), v);
-        }
         c.save(&files.last)?;
         laps.lap("files");
     }
