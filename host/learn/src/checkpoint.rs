@@ -123,9 +123,9 @@ impl Checkpoint {
             .iter()
             .map(|(k, e)| {
                 let b = match &e.data {
-                    Data::F32(v) => (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
-                    Data::F64(v) => (Dtype::F64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
-                    Data::U16(v) => (Dtype::U16, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                    Data::F32(v) => (Dtype::F32, le_bytes(v, f32::to_le_bytes)),
+                    Data::F64(v) => (Dtype::F64, le_bytes(v, f64::to_le_bytes)),
+                    Data::U16(v) => (Dtype::U16, le_bytes(v, u16::to_le_bytes)),
                 };
                 (k, b)
             })
@@ -200,6 +200,15 @@ impl Checkpoint {
     fn bad(&self, path: &Path, why: String) -> LearnError {
         LearnError::Checkpoint { path: path.to_path_buf(), why }
     }
+}
+
+/// The little-endian bytes of `values`.
+fn le_bytes<T: Copy, const N: usize>(values: &[T], to_le: impl Fn(T) -> [u8; N]) -> Vec<u8> {
+    let mut out = vec![0u8; values.len() * N];
+    for (o, &x) in out.chunks_exact_mut(N).zip(values) {
+        o.copy_from_slice(&to_le(x));
+    }
+    out
 }
 
 fn tmp_path(path: &Path) -> PathBuf {
