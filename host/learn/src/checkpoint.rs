@@ -3,9 +3,11 @@
 //! with `safetensors.numpy.load_file`.
 
 use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::error::LearnError;
 
@@ -18,6 +20,26 @@ pub enum Data {
     F64(Vec<f64>),
     /// 16-bit unsigned integers (event counts).
     U16(Vec<u16>),
+}
+
+impl Data {
+    /// Number of values.
+    fn len(&self) -> usize {
+        match self {
+            Data::F32(v) => v.len(),
+            Data::F64(v) => v.len(),
+            Data::U16(v) => v.len(),
+        }
+    }
+
+    /// Bytes per value (also the value's alignment in the file).
+    fn value_bytes(&self) -> usize {
+        match self {
+            Data::F32(_) => 4,
+            Data::F64(_) => 8,
+            Data::U16(_) => 2,
+        }
+    }
 }
 
 /// A tensor: shape and row-major data.
@@ -115,59 +137,59 @@ impl Checkpoint {
         })
     }
 
-    /// Writes the checkpoint to `path` atomically.
+    /// Writes the checkpoint to `path` atomically, streaming the tensors' bytes to the file (no copy of
+    /// the whole file in memory: a DAgger buffer checkpoint is half a gigabyte).
     pub fn save(&self, path: &Path) -> Result<(), LearnError> {
-        let io = |source| LearnError::Io { path: path.to_path_buf(), source };
-        let bytes: BTreeMap<&String, (Dtype, Vec<u8>)> = self
-            .tensors
-            .iter()
-            .map(|(k, e)| {
-                let b = match &e.data {
-                    Data::F32(v) => (Dtype::F32, le_bytes(v, f32::to_le_bytes)),
-                    Data::F64(v) => (Dtype::F64, le_bytes(v, f64::to_le_bytes)),
-                    Data::U16(v) => (Dtype::U16, le_bytes(v, u16::to_le_bytes)),
-                };
-                (k, b)
-            })
-            .collect();
-        let views = self
-            .tensors
-            .iter()
-            .map(|(k, e)| {
-                let (dtype, data) = &bytes[k];
-                TensorView::new(*dtype, e.shape.clone(), data).map(|v| (k.clone(), v))
-            })
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| self.bad(path, format!("{e:?}")))?;
-        let buf = safetensors::tensor::serialize(views, &None).map_err(|e| self.bad(path, format!("{e:?}")))?;
-        let buf = self.with_sorted_metadata(buf).map_err(|e| self.bad(path, e))?;
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(io)?;
+            std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: path.to_path_buf(), source })?;
         }
-        write_atomic(path, &buf)
+        let order = self.file_order();
+        let header = self.header(&order).map_err(|e| self.bad(path, e))?;
+        write_atomic_with(path, |f| {
+            f.write_all(&(header.len() as u64).to_le_bytes())?;
+            f.write_all(&header)?;
+            for (_, e) in &order {
+                match &e.data {
+                    Data::F32(v) => write_le(f, v, f32::to_le_bytes)?,
+                    Data::F64(v) => write_le(f, v, f64::to_le_bytes)?,
+                    Data::U16(v) => write_le(f, v, u16::to_le_bytes)?,
+                }
+            }
+            Ok(())
+        })
     }
 
-    /// `file` (the crate's safetensors bytes, written without metadata) with `__metadata__` added and
-    /// every header key in sorted order. The crate writes the metadata in `HashMap` order, which
-    /// changes from run to run; sorted, the same checkpoint is the same bytes.
-    fn with_sorted_metadata(&self, file: Vec<u8>) -> Result<Vec<u8>, String> {
-        let (len, rest) = file.split_first_chunk::<8>().ok_or("no header length")?;
-        let len = usize::try_from(u64::from_le_bytes(*len)).map_err(|e| e.to_string())?;
-        let (header, data) = rest.split_at_checked(len).ok_or("header longer than the file")?;
-        let mut header: BTreeMap<String, serde_json::Value> =
-            serde_json::from_slice(header).map_err(|e| format!("header: {e}"))?;
+    /// The tensors in the order the safetensors crate lays them out: by descending alignment, then name.
+    fn file_order(&self) -> Vec<(&String, &Entry)> {
+        let mut order: Vec<_> = self.tensors.iter().collect();
+        order.sort_by_key(|(_, e)| std::cmp::Reverse(e.data.value_bytes()));
+        order
+    }
+
+    /// The JSON header of the file with the tensors at `order`'s offsets: every key sorted (the crate
+    /// writes `HashMap` order, which changes from run to run, so the same checkpoint is the same bytes),
+    /// padded with spaces so the data starts 8-byte aligned, as the crate pads it.
+    fn header(&self, order: &[(&String, &Entry)]) -> Result<Vec<u8>, String> {
+        let mut header = BTreeMap::new();
+        let mut offset = 0usize;
+        for (name, e) in order {
+            let end = offset + e.data.len() * e.data.value_bytes();
+            let dtype = match e.data {
+                Data::F32(_) => "F32",
+                Data::F64(_) => "F64",
+                Data::U16(_) => "U16",
+            };
+            let info = serde_json::json!({ "dtype": dtype, "shape": e.shape, "data_offsets": [offset, end] });
+            header.insert((*name).clone(), info);
+            offset = end;
+        }
         if !self.metadata.is_empty() {
             let meta = self.metadata.iter().map(|(k, v)| (k.clone(), serde_json::Value::from(v.as_str())));
             header.insert("__metadata__".into(), serde_json::Value::Object(meta.collect()));
         }
         let mut header = serde_json::to_vec(&header).map_err(|e| format!("header: {e}"))?;
-        // The data starts 8-byte aligned, padded with spaces as the crate pads it.
         header.resize(header.len().next_multiple_of(8), b' ');
-        let mut out = Vec::with_capacity(8 + header.len() + data.len());
-        out.extend_from_slice(&(header.len() as u64).to_le_bytes());
-        out.extend_from_slice(&header);
-        out.extend_from_slice(data);
-        Ok(out)
+        Ok(header)
     }
 
     /// Reads a checkpoint; any malformed content is a [`LearnError::Checkpoint`].
@@ -202,13 +224,21 @@ impl Checkpoint {
     }
 }
 
-/// The little-endian bytes of `values`.
-fn le_bytes<T: Copy, const N: usize>(values: &[T], to_le: impl Fn(T) -> [u8; N]) -> Vec<u8> {
-    let mut out = vec![0u8; values.len() * N];
-    for (o, &x) in out.chunks_exact_mut(N).zip(values) {
-        o.copy_from_slice(&to_le(x));
+/// Writes `values` little-endian to `f`, a block at a time.
+fn write_le<T: Copy, const N: usize>(
+    f: &mut impl Write,
+    values: &[T],
+    to_le: impl Fn(T) -> [u8; N],
+) -> std::io::Result<()> {
+    let mut block = vec![0u8; 1 << 16];
+    for chunk in values.chunks(block.len() / N) {
+        let bytes = &mut block[..chunk.len() * N];
+        for (o, &x) in bytes.chunks_exact_mut(N).zip(chunk) {
+            o.copy_from_slice(&to_le(x));
+        }
+        f.write_all(bytes)?;
     }
-    out
+    Ok(())
 }
 
 fn tmp_path(path: &Path) -> PathBuf {
@@ -219,8 +249,21 @@ fn tmp_path(path: &Path) -> PathBuf {
 
 /// Writes `bytes` to `path` through `<path>.tmp` and a rename, so a crash never leaves a torn file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), LearnError> {
+    write_atomic_with(path, |f| f.write_all(bytes))
+}
+
+/// Writes the file `write` produces to `path` through `<path>.tmp` and a rename.
+fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
+) -> Result<(), LearnError> {
     let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(|source| LearnError::Io { path: tmp.clone(), source })?;
+    let written = File::create(&tmp).and_then(|f| {
+        let mut f = BufWriter::new(f);
+        write(&mut f)?;
+        f.flush()
+    });
+    written.map_err(|source| LearnError::Io { path: tmp.clone(), source })?;
     std::fs::rename(&tmp, path).map_err(|source| LearnError::Io { path: path.to_path_buf(), source })
 }
 
@@ -264,6 +307,52 @@ mod tests {
         assert!(files.iter().all(|f| *f == files[0]), "the bytes differ between saves");
         let header_len = u64::from_le_bytes(files[0][..8].try_into().unwrap());
         assert_eq!(header_len % 8, 0, "the data must start 8-byte aligned");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    /// The file is what the safetensors crate serialises for the same tensors and metadata: the same
+    /// header (as JSON; the crate's key order varies) and the same data bytes.
+    #[test]
+    fn the_file_is_the_crates_serialisation() {
+        use safetensors::tensor::TensorView;
+        let dir = std::env::temp_dir().join(format!("evpilot-ckpt-crate-{}", std::process::id()));
+        let path = dir.join("c.safetensors");
+        let mut c = Checkpoint::default();
+        c.put_u16("a.counts", (0..70_001).map(|i| (i * 37 % 65_536) as u16).collect());
+        c.put_f32("b.w", vec![3, 40_000], (0..120_000).map(|i| i as f32 * -0.25).collect());
+        c.put_f64("c.mean", vec![0.1, 1.0 / 3.0, -7.5]);
+        c.put_f32("z.bias", vec![1], vec![2.0]);
+        c.metadata.insert("format".into(), "test".into());
+        c.metadata.insert("round".into(), "3".into());
+        c.save(&path).unwrap();
+        let ours = std::fs::read(&path).unwrap();
+
+        let bytes: Vec<(String, Dtype, Vec<u8>, Vec<usize>)> = c
+            .tensors
+            .iter()
+            .map(|(k, e)| {
+                let (dtype, b) = match &e.data {
+                    Data::F32(v) => (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                    Data::F64(v) => (Dtype::F64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                    Data::U16(v) => (Dtype::U16, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+                };
+                (k.clone(), dtype, b, e.shape.clone())
+            })
+            .collect();
+        let views = bytes.iter().map(|(k, d, b, s)| (k.clone(), TensorView::new(*d, s.clone(), b).unwrap()));
+        let meta = Some(c.metadata.clone().into_iter().collect());
+        let crate_file = safetensors::tensor::serialize(views, &meta).unwrap();
+
+        let split = |f: &[u8]| {
+            let n = u64::from_le_bytes(f[..8].try_into().unwrap()) as usize;
+            let header: serde_json::Value = serde_json::from_slice(&f[8..8 + n]).unwrap();
+            (header, f[8 + n..].to_vec())
+        };
+        let (our_header, our_data) = split(&ours);
+        let (crate_header, crate_data) = split(&crate_file);
+        assert_eq!(our_header, crate_header);
+        assert!(our_data == crate_data, "the data bytes differ from the crate's");
+        assert_eq!(ours.len(), crate_file.len());
         std::fs::remove_dir_all(dir).unwrap();
     }
 
