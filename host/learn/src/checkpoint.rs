@@ -173,6 +173,9 @@ impl Checkpoint {
         let mut header = BTreeMap::new();
         let mut offset = 0usize;
         for (name, e) in order {
+            if e.shape.iter().product::<usize>() != e.data.len() {
+                return Err(format!("tensor `{name}` has shape {:?} but {} values", e.shape, e.data.len()));
+            }
             let end = offset + e.data.len() * e.data.value_bytes();
             let dtype = match e.data {
                 Data::F32(_) => "F32",
@@ -354,6 +357,16 @@ mod tests {
         assert!(our_data == crate_data, "the data bytes differ from the crate's");
         assert_eq!(ours.len(), crate_file.len());
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn a_shape_that_does_not_match_the_data_is_an_error() {
+        let path = std::env::temp_dir().join(format!("evpilot-ckpt-shape-{}.safetensors", std::process::id()));
+        let mut c = Checkpoint::default();
+        c.put_f32("w", vec![2, 3], vec![1.0; 5]);
+        let err = c.save(&path).unwrap_err().to_string();
+        assert!(err.contains("`w` has shape [2, 3] but 5 values"), "{err}");
+        assert!(!path.exists() && !tmp_path(&path).exists());
     }
 
     #[test]
