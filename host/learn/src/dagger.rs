@@ -223,18 +223,13 @@ pub fn train(
     std::fs::create_dir_all(dir).map_err(|source| LearnError::Io { path: dir.to_path_buf(), source })?;
     let last = last_path(dir);
     let resumed = if resume && last.exists() { Some(Checkpoint::load(&last)?) } else { None };
-    let offline = Student::load(offline_student, Device::Cpu)?;
     let student = match (&resumed, start) {
         (Some(c), _) => Student::from_checkpoint(c, &last, Device::Cpu)?,
-        (None, Start::Offline) => offline,
-        (None, Start::Scratch) => Student::new(
-            &offline.cfg,
-            offline.shapes.clone(),
-            offline.obs_norm.clone(),
-            offline.scales,
-            seed,
-            Device::Cpu,
-        )?,
+        (None, Start::Offline) => Student::load(offline_student, Device::Cpu)?,
+        (None, Start::Scratch) => {
+            let offline = Student::load(offline_student, Device::Cpu)?;
+            Student::new(&offline.cfg, offline.shapes, offline.obs_norm, offline.scales, seed, Device::Cpu)?
+        }
     };
     if student.shapes.events_hwc != crate::dataset::shapes_of(model).events_hwc {
         return Err(LearnError::Data {
