@@ -159,8 +159,10 @@ def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, args):
     for name, cols in [("h_S", None), ("blind + h_S", blind)]:
         a, at = (h, ht) if cols is None else (torch.cat([x[:, cols], h], 1), torch.cat([xt[:, cols], ht], 1))
         e = fit(lambda: mlp(a.shape[1], dmap.shape[1], tanh=False), a, dmap, at, dmap_t, args.steps, args.batch, args.seed)
+        per_bin = 1 - e / dmap_t.var(0).numpy()
         print(f"| scaled distance map from {name}: MSE {e.mean():.4f} "
-              f"(held-out variance {var:.4f}, explained {1 - e.mean() / var:.2f}) | | |", flush=True)
+              f"(held-out variance {var:.4f}, explained {1 - e.mean() / var:.2f}) | explained per bin, "
+              f"left to right | {', '.join(f'{v:.2f}' for v in per_bin)} |", flush=True)
 
 
 def main():
