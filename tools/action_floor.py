@@ -9,7 +9,8 @@ perception to count. It first prints where the teacher points the camera: how of
 of flight lies outside the image. With `--student`, it also evaluates students' shared decoder A on the held-out
 rows, fed by the approximate student F̂_S(o) and by zero features (A's blind part). With `--features`
 (an offline stage's `features.safetensors`, h_S of every row), it asks what the event features add:
-a blind MLP that also sees h_S, and how much of the distance map h_S predicts.
+a blind MLP that also sees h_S, and how much of the distance map h_S predicts, per bin and per
+bin angle from the direction of flight.
 
     python3 tools/action_floor.py runs/quick --student runs/quick/offline/student.safetensors \
         --features runs/quick/offline/features.safetensors
@@ -68,9 +69,10 @@ def mlp(n_in, n_out=4, tanh=True):
     return torch.nn.Sequential(*layers, *([torch.nn.Tanh()] if tanh else []))
 
 
-def fit(make, x, y, xt, yt, steps, batch, seed):
+def fit(make, x, y, xt, yt, steps, batch, seed, per_row=False):
     """Builds `make()` (seeded) and trains it with Adam 1e-3, decaying as a cosine over `steps` batches
-    of `batch` random rows; returns the held-out MSE per action dimension."""
+    of `batch` random rows; returns the held-out MSE per output dimension (per row and dimension with
+    `per_row`)."""
     torch.manual_seed(seed)
     net = make()
     opt = torch.optim.Adam(net.parameters(), 1e-3)
@@ -84,7 +86,8 @@ def fit(make, x, y, xt, yt, steps, batch, seed):
         opt.step()
         sched.step()
     with torch.no_grad():
-        return ((net(xt) - yt) ** 2).mean(0).numpy()
+        sq = ((net(xt) - yt) ** 2).numpy()
+    return sq if per_row else sq.mean(0)
 
 
 def safetensors(path: Path):
@@ -124,25 +127,51 @@ def wrap_deg(a):
     return (np.degrees(a) + 180.0) % 360.0 - 180.0
 
 
+def flight_angles(obs, min_speed_mps=3.0):
+    """Per row: the heading's yaw from the command's, the direction of flight's from the heading's
+    (degrees, counter-clockwise = left), and whether it flies faster than `min_speed_mps`."""
+    r = obs[:, STATE][:, 1:10].reshape(-1, 3, 3)  # body → world, row-major: column 0 is the body x axis
+    cmd = np.einsum("nij,nj->ni", r, obs[:, CMD])  # the command in the world frame
+    v = obs[:, STATE][:, 10:13]
+    heading = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    off_cmd = wrap_deg(heading - np.arctan2(cmd[:, 1], cmd[:, 0]))
+    flight = wrap_deg(np.arctan2(v[:, 1], v[:, 0]) - heading)
+    return off_cmd, flight, np.hypot(v[:, 0], v[:, 1]) > min_speed_mps
+
+
 def heading_report(obs, hfov_deg, min_speed_mps=3.0):
     """Prints where the teacher points its body x axis (the camera's axis) on the rows flying faster
     than `min_speed_mps`: its heading from the command, and the direction of flight from the heading,
     against the camera's half field of view. An event student cannot see where it flies when the
     teacher it imitates flies outside the image."""
-    r = obs[:, STATE][:, 1:10].reshape(-1, 3, 3)  # body → world, row-major: column 0 is the body x axis
-    cmd = np.einsum("nij,nj->ni", r, obs[:, CMD])  # the command in the world frame
-    v = obs[:, STATE][:, 10:13]
-    fast = np.hypot(v[:, 0], v[:, 1]) > min_speed_mps
-    heading = np.arctan2(r[:, 1, 0], r[:, 0, 0])
-    off_cmd = wrap_deg(heading - np.arctan2(cmd[:, 1], cmd[:, 0]))[fast]
-    flight = wrap_deg(np.arctan2(v[:, 1], v[:, 0]) - heading)[fast]
+    off_cmd, flight, fast = flight_angles(obs, min_speed_mps)
+    off_cmd, flight = off_cmd[fast], flight[fast]
     pct = lambda a: " / ".join(f"{x:.0f}" for x in np.percentile(a, [5, 50, 95]))
     print(f"heading − command [deg], 5th / 50th / 95th percentile: {pct(off_cmd)}; direction of flight − heading: "
           f"{pct(flight)}; outside the camera's ±{hfov_deg / 2:g}°: {np.mean(np.abs(flight) > hfov_deg / 2):.0%} "
           f"of {fast.sum()} rows faster than {min_speed_mps:g} m/s")
 
 
-def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, args):
+def explained_by_flight_angle(sq, dmap_t, obs_t, bin_width_deg, bucket_deg=22.5, min_speed_mps=3.0):
+    """Explained variance of the distance-map bins grouped by their centre's angle from the direction
+    of flight (degrees, left positive), on the held-out rows flying faster than `min_speed_mps`: tells
+    whether a bin is hard to predict for where it lies in the image or for where the flight goes.
+    `sq` holds the fit's squared errors per row and bin; bin 0 is the leftmost (`distance_map.rs`)."""
+    _, flight, fast = flight_angles(obs_t, min_speed_mps)
+    n = dmap_t.shape[1]
+    centre = bin_width_deg * (n / 2 - np.arange(n) - 0.5)  # relative to the heading
+    rel = (centre[None, :] - flight[:, None])[fast]
+    bucket = np.floor(rel / bucket_deg + 0.5).astype(int)
+    values, sq = dmap_t.numpy()[fast], sq[fast]
+    cells = []
+    for b in range(bucket.min(), bucket.max() + 1):
+        m = bucket == b
+        if m.sum() >= 500:  # buckets with fewer bin readings are too noisy to print
+            cells.append(f"{b * bucket_deg:+.1f}°: {1 - sq[m].mean() / values[m].var():.2f} ({m.sum()})")
+    return ", ".join(cells)
+
+
+def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, obs_t, args):
     """Prints what the event features h_S at `path` (train rows, then held-out rows) add to the blind
     observation `x`, and how much of the distance map `dmap` (scaled as the auxiliary decoder's
     target) they predict."""
@@ -158,11 +187,15 @@ def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, args):
     var = dmap_t.var(0).mean().item()
     for name, cols in [("h_S", None), ("blind + h_S", blind)]:
         a, at = (h, ht) if cols is None else (torch.cat([x[:, cols], h], 1), torch.cat([xt[:, cols], ht], 1))
-        e = fit(lambda: mlp(a.shape[1], dmap.shape[1], tanh=False), a, dmap, at, dmap_t, args.steps, args.batch, args.seed)
+        sq = fit(lambda: mlp(a.shape[1], dmap.shape[1], tanh=False), a, dmap, at, dmap_t, args.steps, args.batch,
+                 args.seed, per_row=True)
+        e = sq.mean(0)
         per_bin = 1 - e / dmap_t.var(0).numpy()
         print(f"| scaled distance map from {name}: MSE {e.mean():.4f} "
               f"(held-out variance {var:.4f}, explained {1 - e.mean() / var:.2f}) | explained per bin, "
               f"left to right | {', '.join(f'{v:.2f}' for v in per_bin)} |", flush=True)
+        print(f"| the same, per bin angle from the direction of flight (bin readings) | | "
+              f"{explained_by_flight_angle(sq, dmap_t, obs_t, args.bin_width_deg)} |", flush=True)
 
 
 def main():
@@ -171,6 +204,7 @@ def main():
     ap.add_argument("--student", type=Path, action="append", default=[], help="student.safetensors to evaluate")
     ap.add_argument("--features", type=Path, action="append", default=[], help="features.safetensors (h_S) to probe")
     ap.add_argument("--camera-hfov-deg", type=float, default=90.0, help="[sim.camera] hfov_deg")
+    ap.add_argument("--bin-width-deg", type=float, default=11.25, help="[sim.sensor] bin_width_deg")
     ap.add_argument("--holdout-fraction", type=float, default=0.1, help="[offline] holdout_fraction")
     ap.add_argument("--steps", type=int, default=2000, help="batches per fit (the quick offline stage: 2000)")
     ap.add_argument("--batch", type=int, default=128, help="rows per batch (the quick offline stage: 16 × 8)")
@@ -198,7 +232,7 @@ def main():
     scale = max(float(obs[:, DISTANCE_MAP:].max()), 1e-6)
     dmap, dmap_t = (torch.tensor(o[:, DISTANCE_MAP:] / scale, dtype=torch.float32) for o in (obs, obs_t))
     for path in args.features:
-        feature_fits(path, x, y, xt, yt, dmap, dmap_t, args)
+        feature_fits(path, x, y, xt, yt, dmap, dmap_t, obs_t, args)
     for path in args.student:
         approx, blind = student_mse(path, obs_t.astype(np.float64), act_t.astype(np.float64))
         print(f"| {path}: A(F̂_S(o), o) | {approx:.4f} | |")
