@@ -9,8 +9,8 @@ perception to count. It first prints where the teacher points the camera: how of
 of flight lies outside the image. With `--student`, it also evaluates students' shared decoder A on the held-out
 rows, fed by the approximate student F̂_S(o) and by zero features (A's blind part). With `--features`
 (an offline stage's `features.safetensors`, h_S of every row), it asks what the event features add:
-a blind MLP that also sees h_S, and how much of the distance map h_S predicts, per bin and per
-bin angle from the direction of flight.
+a blind MLP that also sees h_S, and how much of the distance map h_S predicts, per bin, per
+bin angle from the direction of flight, and for trees on the path at each distance.
 
     python3 tools/action_floor.py runs/quick --student runs/quick/offline/student.safetensors \
         --features runs/quick/offline/features.safetensors
@@ -69,10 +69,9 @@ def mlp(n_in, n_out=4, tanh=True):
     return torch.nn.Sequential(*layers, *([torch.nn.Tanh()] if tanh else []))
 
 
-def fit(make, x, y, xt, yt, steps, batch, seed, per_row=False):
+def fit(make, x, y, xt, steps, batch, seed):
     """Builds `make()` (seeded) and trains it with Adam 1e-3, decaying as a cosine over `steps` batches
-    of `batch` random rows; returns the held-out MSE per output dimension (per row and dimension with
-    `per_row`)."""
+    of `batch` random rows of (`x`, `y`); returns its predictions for the held-out inputs `xt`."""
     torch.manual_seed(seed)
     net = make()
     opt = torch.optim.Adam(net.parameters(), 1e-3)
@@ -86,8 +85,12 @@ def fit(make, x, y, xt, yt, steps, batch, seed, per_row=False):
         opt.step()
         sched.step()
     with torch.no_grad():
-        sq = ((net(xt) - yt) ** 2).numpy()
-    return sq if per_row else sq.mean(0)
+        return net(xt).numpy()
+
+
+def mse(pred, yt):
+    """Held-out MSE per output dimension."""
+    return ((pred - yt.numpy()) ** 2).mean(0)
 
 
 def safetensors(path: Path):
@@ -171,24 +174,44 @@ def explained_by_flight_angle(sq, dmap_t, obs_t, bin_width_deg, bucket_deg=22.5,
     return ", ".join(cells)
 
 
-def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, obs_t, args):
+def near_trees(pred_m, true_m, obs_t, bin_width_deg, near_m=4.0, min_speed_mps=3.0):
+    """Prints, for the bins on the path (centre within one bin width of the direction of flight) and
+    those beside it (up to 45° off), what a fit predicts for trees at each true distance: its mean,
+    RMSE and how often it reads nearer than `near_m`: does the student see the tree it flies at?"""
+    _, flight, fast = flight_angles(obs_t, min_speed_mps)
+    n = true_m.shape[1]
+    rel = np.abs(bin_width_deg * (n / 2 - np.arange(n) - 0.5)[None, :] - flight[:, None])
+    print(f"| true distance (m): mean predicted, RMSE (m), share read < {near_m:g} m, bin readings | on the path | beside it |")
+    print("|---|---|---|")
+    edges = [0.0, 2.0, 4.0, 6.0, 8.0, float(true_m.max())]
+    for lo, hi in zip(edges, edges[1:]):
+        cells = []
+        for where in (rel < bin_width_deg, (rel >= bin_width_deg) & (rel < 45.0)):
+            m = where & fast[:, None] & (true_m >= lo) & ((true_m < hi) if hi < edges[-1] else True)
+            err = pred_m[m] - true_m[m]
+            cells.append(f"{pred_m[m].mean():.1f}, {np.sqrt((err ** 2).mean()):.1f}, "
+                         f"{(pred_m[m] < near_m).mean():.2f}, {m.sum()}" if m.any() else "–")
+        print(f"| {lo:g}–{hi:g} | {cells[0]} | {cells[1]} |", flush=True)
+
+
+def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, scale, obs_t, args):
     """Prints what the event features h_S at `path` (train rows, then held-out rows) add to the blind
-    observation `x`, and how much of the distance map `dmap` (scaled as the auxiliary decoder's
-    target) they predict."""
+    observation `x`, and how much of the distance map `dmap` (metres over `scale`, as the auxiliary
+    decoder's target) they predict."""
     h = torch.tensor(safetensors(path)["h_S"], dtype=torch.float32)
     if len(h) != len(x) + len(xt):
         raise SystemExit(f"{path}: {len(h)} feature rows, the dataset has {len(x) + len(xt)}")
     mean, std = h[: len(x)].mean(0), h[: len(x)].std(0) + 1e-6
     h, ht = (h[: len(x)] - mean) / std, (h[len(x) :] - mean) / std
     blind = slice(0, DISTANCE_MAP)
-    e = fit(lambda: mlp(DISTANCE_MAP + h.shape[1]), torch.cat([x[:, blind], h], 1), y,
-            torch.cat([xt[:, blind], ht], 1), yt, args.steps, args.batch, args.seed)
+    e = mse(fit(lambda: mlp(DISTANCE_MAP + h.shape[1]), torch.cat([x[:, blind], h], 1), y,
+                torch.cat([xt[:, blind], ht], 1), args.steps, args.batch, args.seed), yt)
     print(f"| MLP, blind + h_S ({path}) | {e.mean():.4f} | {', '.join(f'{v:.4f}' for v in e)} |", flush=True)
     var = dmap_t.var(0).mean().item()
     for name, cols in [("h_S", None), ("blind + h_S", blind)]:
         a, at = (h, ht) if cols is None else (torch.cat([x[:, cols], h], 1), torch.cat([xt[:, cols], ht], 1))
-        sq = fit(lambda: mlp(a.shape[1], dmap.shape[1], tanh=False), a, dmap, at, dmap_t, args.steps, args.batch,
-                 args.seed, per_row=True)
+        pred = fit(lambda: mlp(a.shape[1], dmap.shape[1], tanh=False), a, dmap, at, args.steps, args.batch, args.seed)
+        sq = (pred - dmap_t.numpy()) ** 2
         e = sq.mean(0)
         per_bin = 1 - e / dmap_t.var(0).numpy()
         print(f"| scaled distance map from {name}: MSE {e.mean():.4f} "
@@ -196,6 +219,7 @@ def feature_fits(path: Path, x, y, xt, yt, dmap, dmap_t, obs_t, args):
               f"left to right | {', '.join(f'{v:.2f}' for v in per_bin)} |", flush=True)
         print(f"| the same, per bin angle from the direction of flight (bin readings) | | "
               f"{explained_by_flight_angle(sq, dmap_t, obs_t, args.bin_width_deg)} |", flush=True)
+        near_trees(pred * scale, dmap_t.numpy() * scale, obs_t, args.bin_width_deg)
 
 
 def main():
@@ -226,13 +250,13 @@ def main():
     print(f"| Fit ({args.steps} × {args.batch} rows) | Held-out action MSE | thrust, roll, pitch, yaw |")
     print("|---|---|---|")
     for name, make, cols in fits:
-        e = fit(make, x[:, cols], y, xt[:, cols], yt, args.steps, args.batch, args.seed)
+        e = mse(fit(make, x[:, cols], y, xt[:, cols], args.steps, args.batch, args.seed), yt)
         print(f"| {name} | {e.mean():.4f} | {', '.join(f'{v:.4f}' for v in e)} |", flush=True)
     # As the auxiliary decoder's target: metres over the largest training value (`offline::max_or_one`).
     scale = max(float(obs[:, DISTANCE_MAP:].max()), 1e-6)
     dmap, dmap_t = (torch.tensor(o[:, DISTANCE_MAP:] / scale, dtype=torch.float32) for o in (obs, obs_t))
     for path in args.features:
-        feature_fits(path, x, y, xt, yt, dmap, dmap_t, obs_t, args)
+        feature_fits(path, x, y, xt, yt, dmap, dmap_t, scale, obs_t, args)
     for path in args.student:
         approx, blind = student_mse(path, obs_t.astype(np.float64), act_t.astype(np.float64))
         print(f"| {path}: A(F̂_S(o), o) | {approx:.4f} | |")
