@@ -155,16 +155,21 @@ def heading_report(obs, hfov_deg, min_speed_mps=3.0):
           f"of {fast.sum()} rows faster than {min_speed_mps:g} m/s")
 
 
-def explained_by_flight_angle(sq, dmap_t, obs_t, bin_width_deg, bucket_deg=22.5, min_speed_mps=3.0):
-    """Explained variance of the distance-map bins grouped by their centre's angle from the direction
-    of flight (degrees, left positive), on the held-out rows flying faster than `min_speed_mps`: tells
-    whether a bin is hard to predict for where it lies in the image or for where the flight goes.
-    `sq` holds the fit's squared errors per row and bin; bin 0 is the leftmost (`distance_map.rs`)."""
+def bin_angles_from_flight(obs_t, n_bins, bin_width_deg, min_speed_mps=3.0):
+    """Each distance-map bin centre's angle from the direction of flight (degrees, left positive; bin 0
+    is the leftmost, `distance_map.rs`), per row, and the mask of rows faster than `min_speed_mps`."""
     _, flight, fast = flight_angles(obs_t, min_speed_mps)
-    n = dmap_t.shape[1]
-    centre = bin_width_deg * (n / 2 - np.arange(n) - 0.5)  # relative to the heading
-    rel = (centre[None, :] - flight[:, None])[fast]
-    bucket = np.floor(rel / bucket_deg + 0.5).astype(int)
+    centre = bin_width_deg * (n_bins / 2 - np.arange(n_bins) - 0.5)  # relative to the heading
+    return centre[None, :] - flight[:, None], fast
+
+
+def explained_by_flight_angle(sq, dmap_t, obs_t, bin_width_deg, bucket_deg=22.5):
+    """Explained variance of the distance-map bins grouped by their centre's angle from the direction
+    of flight, on the held-out rows flying faster than 3 m/s: tells whether a bin is hard to predict
+    for where it lies in the image or for where the flight goes. `sq` holds the fit's squared errors
+    per row and bin."""
+    rel, fast = bin_angles_from_flight(obs_t, dmap_t.shape[1], bin_width_deg)
+    bucket = np.floor(rel[fast] / bucket_deg + 0.5).astype(int)
     values, sq = dmap_t.numpy()[fast], sq[fast]
     cells = []
     for b in range(bucket.min(), bucket.max() + 1):
@@ -174,13 +179,12 @@ def explained_by_flight_angle(sq, dmap_t, obs_t, bin_width_deg, bucket_deg=22.5,
     return ", ".join(cells)
 
 
-def near_trees(pred_m, true_m, obs_t, bin_width_deg, near_m=4.0, min_speed_mps=3.0):
+def near_trees(pred_m, true_m, obs_t, bin_width_deg, near_m=4.0):
     """Prints, for the bins on the path (centre within one bin width of the direction of flight) and
     those beside it (up to 45° off), what a fit predicts for trees at each true distance: its mean,
     RMSE and how often it reads nearer than `near_m`: does the student see the tree it flies at?"""
-    _, flight, fast = flight_angles(obs_t, min_speed_mps)
-    n = true_m.shape[1]
-    rel = np.abs(bin_width_deg * (n / 2 - np.arange(n) - 0.5)[None, :] - flight[:, None])
+    rel, fast = bin_angles_from_flight(obs_t, true_m.shape[1], bin_width_deg)
+    rel = np.abs(rel)
     print(f"| true distance (m): mean predicted, RMSE (m), share read < {near_m:g} m, bin readings | on the path | beside it |")
     print("|---|---|---|")
     edges = [0.0, 2.0, 4.0, 6.0, 8.0, float(true_m.max())]
