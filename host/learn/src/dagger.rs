@@ -6,10 +6,10 @@
 //! offline trainer's update, `[dagger]` sizes). "DAgger" starts from freshly initialised networks,
 //! "BC+DAgger" from the offline student; both use the offline student's observation normalisation.
 //!
-//! Files in the output directory: `last.safetensors` (resume point after the last round and after the
-//! first round that ends [`CHECKPOINT_EVERY_S`] after the previous checkpoint: student, Adam, the
-//! aggregated rows with their event stacks, counters; [`crate::round_state`]), `student.safetensors`,
-//! `log.csv` (the online log's columns; the loss is the BC loss, `align_loss` is 0), `curve.svg`/`.png`.
+//! Files in the output directory: `last.safetensors` (resume point, written when
+//! [`crate::round_state::checkpoint_due`]: student, Adam, the aggregated rows with their event stacks,
+//! counters; [`crate::round_state`]), `student.safetensors`, `log.csv` (the online log's columns; the
+//! loss is the BC loss, `align_loss` is 0), `curve.svg`/`.png`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -28,15 +28,10 @@ use crate::error::LearnError;
 use crate::offline::{LossWeights, OfflineConfig};
 use crate::online::{OnlineConfig, RoundRow};
 use crate::phases::{Laps, Phases};
-use crate::round_state::RoundState;
+use crate::round_state::{RoundState, checkpoint_due};
 use crate::sequences::{EventSequences, SimLabels};
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
-
-/// Least wall time between two resume checkpoints, s. Each holds the aggregated event stacks (503 MB
-/// at the quick preset's 20,000 rows, about 3 s to write on the development VM), so one per round
-/// would add a sixth to the baseline's time; a stopped run loses at most this and a round.
-pub const CHECKPOINT_EVERY_S: f64 = 300.0;
 
 /// Where a DAgger baseline starts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -378,7 +373,7 @@ pub fn train(
         }
         crate::curve::log_line(&mut log, &files_log, &row.csv())?;
         on_round(&row);
-        if round + 1 == online.rounds || saved.elapsed().as_secs_f64() >= CHECKPOINT_EVERY_S {
+        if checkpoint_due(round + 1, online.rounds, saved) {
             let at = RoundState { round: round + 1, env_steps, action_mse_ema: ema, wall_s: row.wall_s };
             let mut c = at.checkpoint(&student, &adam);
             put_buffer(&mut c, &buffer);

@@ -20,8 +20,9 @@
 //! default); zero weights on both F̂_S terms freeze F̂_S. The event encoder and every unselected
 //! parameter stay bit-identical.
 //!
-//! Files in the output directory: `last.safetensors` (resume point: student, Adam, aggregated data,
-//! counters), `student.safetensors` (the fine-tuned student), `log.csv`, `curve.svg`/`.png`.
+//! Files in the output directory: `last.safetensors` (resume point, written when
+//! [`crate::round_state::checkpoint_due`]: student, Adam, aggregated data, counters),
+//! `student.safetensors` (the fine-tuned student), `log.csv`, `curve.svg`/`.png`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -38,7 +39,7 @@ use crate::checkpoint::Checkpoint;
 use crate::dataset::Dataset;
 use crate::error::LearnError;
 use crate::phases::{Laps, Phases};
-use crate::round_state::RoundState;
+use crate::round_state::{RoundState, checkpoint_due};
 use crate::sgdr::Schedule;
 use crate::student_model::Student;
 use crate::teacher::TeacherPolicy;
@@ -505,6 +506,7 @@ pub fn train(
     let mut log = crate::curve::open_log(&files.log, CSV_HEADER)?;
     let t0 = Instant::now();
     let mut laps = Laps::from(t0);
+    let mut saved = t0;
     let mut teacher = teacher.clone();
     while round < cfg.rounds {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -581,11 +583,14 @@ pub fn train(
         crate::curve::log_line(&mut log, &files.log, &row.csv())?;
         on_round(&row);
         round += 1;
-        let at = RoundState { round, env_steps, action_mse_ema: ema, wall_s: row.wall_s };
-        let mut c = at.checkpoint(&student, &adam);
-        c.put_f32("buffer.obs", vec![buffer.obs.len()], buffer.obs.clone());
-        c.put_f32("buffer.action", vec![buffer.action.len()], buffer.action.clone());
-        c.save(&files.last)?;
+        if checkpoint_due(round, cfg.rounds, saved) {
+            let at = RoundState { round, env_steps, action_mse_ema: ema, wall_s: row.wall_s };
+            let mut c = at.checkpoint(&student, &adam);
+            c.put_f32("buffer.obs", vec![buffer.obs.len()], buffer.obs.clone());
+            c.put_f32("buffer.action", vec![buffer.action.len()], buffer.action.clone());
+            c.save(&files.last)?;
+            saved = Instant::now();
+        }
         laps.lap("files");
     }
     student.checkpoint().save(&files.student)?;
