@@ -10,9 +10,10 @@
 //! output clamp `[act_min, act_max]`; sigmoid, tanh and SiLU are 256-entry tables ([`apply_lut`]).
 //!
 //! On x86-64 with AVX2 (detected at run time) the convolutions and element-wise kernels take the
-//! register-blocked versions of the `*_avx2` submodules, which compute the same integers as the
-//! portable loops (tested for equality). Like those, they stage per-layer data on the stack, never
-//! on the heap: a one-group convolution on the AVX2 path needs about 130 KiB of it.
+//! register-blocked versions of the `*_avx2` submodules, and the pointwise products those of
+//! `gemm_vnni` where the CPU also has AVX-512 VNNI; all compute the same integers as the portable
+//! loops (tested for equality). Like those, they stage per-layer data on the stack, never on the
+//! heap: a one-group convolution on these paths needs about 140 KiB of it.
 
 use crate::quant::{Requant, to_i8};
 
@@ -25,6 +26,10 @@ mod depthwise_avx2;
 mod elementwise_avx2;
 #[cfg(target_arch = "x86_64")]
 mod gemm_avx2;
+#[cfg(target_arch = "x86_64")]
+mod gemm_vnni;
+#[cfg(target_arch = "x86_64")]
+mod gemm_x86;
 mod in_major;
 #[cfg(target_arch = "x86_64")]
 mod requant_avx2;
@@ -123,9 +128,9 @@ impl Conv2d {
         self.check_buffers(input, weights, bias, requant, out)?;
         check(self.patch_len() <= MAX_PATCH, "patch length")?;
         #[cfg(target_arch = "x86_64")]
-        if crate::cpu::has_avx2() {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            unsafe { self.in_major_avx2(input, weights, bias, requant, out) };
+        if let Some(gemm) = gemm_x86::Gemm::detect() {
+            // SAFETY: the CPU supports AVX2 (a `Gemm` exists only where it does).
+            unsafe { self.in_major_avx2(gemm, input, weights, bias, requant, out) };
             return Ok(());
         }
         self.in_major(input, weights, bias, requant, out);
@@ -202,32 +207,32 @@ impl Conv2d {
         }
     }
 
-    /// [`Conv2d::run_in_major`] on checked buffers with the register-blocked AVX2 kernel, on the
-    /// patches of [`gemm_avx2::PIXELS`] output pixels at a time.
+    /// [`Conv2d::run_in_major`] on checked buffers with the register-blocked kernel `gemm`, on the
+    /// patches of [`gemm_x86::Gemm::pixels`] output pixels at a time.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn in_major_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
-        use gemm_avx2::PIXELS;
+    fn in_major_avx2(
+        &self,
+        gemm: gemm_x86::Gemm,
+        input: &[i8],
+        weights: &[i8],
+        bias: &[i32],
+        requant: &[Requant],
+        out: &mut [i8],
+    ) {
         let k = self.patch_len();
         let oc = self.out_hwc[2];
         let mut staged = [MaybeUninit::uninit(); MAX_OUT_CHANNELS / requant_avx2::LANES];
         let q = gemm_avx2::Output::new(requant, &mut staged, self.output_zp, self.act_min, self.act_max);
-        let mut patches = [0i8; PIXELS * MAX_PATCH];
+        let mut patches = [0i8; gemm_vnni::PIXELS * MAX_PATCH];
         let mut pixel = 0;
-        for dst in out.chunks_mut(PIXELS * oc) {
-            let rows = dst.len() / oc;
-            let patches = &mut patches[..rows * k];
+        for dst in out.chunks_mut(gemm.pixels() * oc) {
+            let patches = &mut patches[..dst.len() / oc * k];
             for patch in patches.chunks_exact_mut(k) {
                 self.gather_patch(input, pixel, patch);
                 pixel += 1;
             }
-            if rows == PIXELS {
-                gemm_avx2::pointwise_pixels::<PIXELS>(patches, self.input_zp, weights, bias, q, dst);
-            } else {
-                for (x, d) in patches.chunks_exact(k).zip(dst.chunks_exact_mut(oc)) {
-                    gemm_avx2::pointwise_pixels::<1>(x, self.input_zp, weights, bias, q, d);
-                }
-            }
+            gemm.pixels_of(patches, self.input_zp, weights, bias, q, dst);
         }
     }
 
@@ -473,21 +478,28 @@ impl Pointwise {
         check(product(&[ic, oc]) == Some(weights.len()), "weights")?;
         check(bias.len() == oc && requant.len() == oc && oc <= MAX_OUT_CHANNELS, "bias or requant")?;
         #[cfg(target_arch = "x86_64")]
-        if crate::cpu::has_avx2() {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            unsafe { self.compute_avx2(input, weights, bias, requant, out) };
+        if let Some(gemm) = gemm_x86::Gemm::detect() {
+            // SAFETY: the CPU supports AVX2 (a `Gemm` exists only where it does).
+            unsafe { self.compute_avx2(gemm, input, weights, bias, requant, out) };
             return Ok(());
         }
         self.compute(input, weights, bias, requant, out);
         Ok(())
     }
 
-    /// The register-blocked AVX2 kernel ([`gemm_avx2`]) on blocks of pixels; the portable loops for
-    /// layers wider than it stages.
+    /// The register-blocked kernel `gemm` on blocks of pixels; the portable loops for layers wider
+    /// than it stages.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
-        use gemm_avx2::PIXELS;
+    fn compute_avx2(
+        &self,
+        gemm: gemm_x86::Gemm,
+        input: &[i8],
+        weights: &[i8],
+        bias: &[i32],
+        requant: &[Requant],
+        out: &mut [i8],
+    ) {
         let (ic, oc) = (self.in_c, self.out_c);
         if ic > MAX_PATCH {
             self.compute(input, weights, bias, requant, out);
@@ -495,14 +507,9 @@ impl Pointwise {
         }
         let mut staged = [MaybeUninit::uninit(); MAX_OUT_CHANNELS / requant_avx2::LANES];
         let q = gemm_avx2::Output::new(requant, &mut staged, self.output_zp, self.act_min, self.act_max);
-        for (x, dst) in input.chunks(PIXELS * ic).zip(out.chunks_mut(PIXELS * oc)) {
-            if dst.len() == PIXELS * oc {
-                gemm_avx2::pointwise_pixels::<PIXELS>(x, self.input_zp, weights, bias, q, dst);
-            } else {
-                for (x, d) in x.chunks_exact(ic).zip(dst.chunks_exact_mut(oc)) {
-                    gemm_avx2::pointwise_pixels::<1>(x, self.input_zp, weights, bias, q, d);
-                }
-            }
+        let pixels = gemm.pixels();
+        for (x, dst) in input.chunks(pixels * ic).zip(out.chunks_mut(pixels * oc)) {
+            gemm.pixels_of(x, self.input_zp, weights, bias, q, dst);
         }
     }
 
@@ -953,6 +960,11 @@ mod tests {
             ([9, 7, 5], 3, 5, 2, 2, 0),
             ([2, 3, 5], 7, 3, 1, 3, 40),
             ([5, 5, 17], 40, 1, 1, 0, -60),
+            // Pointwise products past one 64-byte vector of input channels, not a multiple of 4,
+            // and the longest patch the kernels stage.
+            ([3, 3, 130], 37, 1, 1, 0, 127),
+            ([1, 11, 4095], 20, 1, 1, 0, -128),
+            ([2, 5, 455], 17, 3, 1, 1, 3),
         ];
         for (k, &(hwc, oc, kernel, stride, pad, zp)) in cases.iter().enumerate() {
             let p = Conv2d { input_zp: zp, output_zp: -3, act_min: -110, ..conv(hwc, oc, kernel, stride, pad, 1) };
@@ -974,11 +986,12 @@ mod tests {
             p.in_major(&x, &w_io, &bias, &rq, &mut got);
             assert_eq!(got, want, "case {k}, portable");
             #[cfg(target_arch = "x86_64")]
-            if crate::cpu::has_avx2() {
+            for (name, gemm) in [("AVX2", gemm_x86::Gemm::avx2()), ("fastest", gemm_x86::Gemm::detect())] {
+                let Some(gemm) = gemm else { continue };
                 got.fill(0);
-                // SAFETY: the CPU supports AVX2, checked just above.
-                unsafe { p.in_major_avx2(&x, &w_io, &bias, &rq, &mut got) };
-                assert_eq!(got, want, "case {k}, AVX2");
+                // SAFETY: the CPU supports AVX2 (a `Gemm` exists only where it does).
+                unsafe { p.in_major_avx2(gemm, &x, &w_io, &bias, &rq, &mut got) };
+                assert_eq!(got, want, "case {k}, {name} ({gemm:?})");
             }
             if kernel == 1 && stride == 1 && pad == 0 {
                 let pw = Pointwise {
@@ -993,6 +1006,13 @@ mod tests {
                 got.fill(0);
                 pw.compute(&x, &w_io, &bias, &rq, &mut got);
                 assert_eq!(got, want, "case {k}, pointwise portable");
+                #[cfg(target_arch = "x86_64")]
+                for gemm in [gemm_x86::Gemm::avx2(), gemm_x86::Gemm::detect()].into_iter().flatten() {
+                    got.fill(0);
+                    // SAFETY: the CPU supports AVX2 (a `Gemm` exists only where it does).
+                    unsafe { pw.compute_avx2(gemm, &x, &w_io, &bias, &rq, &mut got) };
+                    assert_eq!(got, want, "case {k}, pointwise {gemm:?}");
+                }
             }
         }
         let grouped = conv([4, 4, 4], 4, 3, 1, 1, 2);

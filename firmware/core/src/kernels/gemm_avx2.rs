@@ -26,12 +26,12 @@ pub(super) const PIXELS: usize = 4;
 /// channels), output zero point and clamp.
 #[derive(Clone, Copy)]
 pub(super) struct Output<'a> {
-    requant: &'a [Requant],
-    blocks: &'a [RequantBlock],
-    range: OutputRange,
-    zero_point: i32,
-    min: i8,
-    max: i8,
+    pub(super) requant: &'a [Requant],
+    pub(super) blocks: &'a [RequantBlock],
+    pub(super) range: OutputRange,
+    pub(super) zero_point: i32,
+    pub(super) min: i8,
+    pub(super) max: i8,
 }
 
 impl<'a> Output<'a> {
