@@ -20,6 +20,14 @@ pub(crate) fn has_avx512_vnni() -> bool {
     cached(&KNOWN, || detect(XCR0_AVX | XCR0_AVX512, LEAF7_EBX_AVX2 | LEAF7_EBX_AVX512, LEAF7_ECX_AVX512_VNNI))
 }
 
+/// Whether the CPU and the operating system support AVX-512 F, BW, VL and VBMI (the byte permutes of the
+/// table lookup); detected once, then cached.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn has_avx512_vbmi() -> bool {
+    static KNOWN: AtomicU8 = AtomicU8::new(0);
+    cached(&KNOWN, || detect(XCR0_AVX | XCR0_AVX512, LEAF7_EBX_AVX512, LEAF7_ECX_AVX512_VBMI))
+}
+
 /// XCR0's SSE and AVX state bits.
 #[cfg(target_arch = "x86_64")]
 const XCR0_AVX: u64 = 0b110;
@@ -32,6 +40,9 @@ const LEAF7_EBX_AVX2: u32 = 1 << 5;
 /// CPUID leaf 7 EBX: AVX512F, AVX512BW and AVX512VL.
 #[cfg(target_arch = "x86_64")]
 const LEAF7_EBX_AVX512: u32 = (1 << 16) | (1 << 30) | (1 << 31);
+/// CPUID leaf 7 ECX: AVX512_VBMI.
+#[cfg(target_arch = "x86_64")]
+const LEAF7_ECX_AVX512_VBMI: u32 = 1 << 1;
 /// CPUID leaf 7 ECX: AVX512_VNNI.
 #[cfg(target_arch = "x86_64")]
 const LEAF7_ECX_AVX512_VNNI: u32 = 1 << 11;
@@ -92,5 +103,10 @@ mod tests {
             && std::arch::is_x86_feature_detected!("avx512vnni");
         assert_eq!(super::has_avx512_vnni(), std_vnni, "AVX2 + AVX-512 F, BW, VL, VNNI");
         assert_eq!(super::has_avx512_vnni(), std_vnni, "and cached");
+        let std_vbmi = std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512vbmi");
+        assert_eq!(super::has_avx512_vbmi(), std_vbmi, "AVX-512 F, BW, VL, VBMI");
     }
 }

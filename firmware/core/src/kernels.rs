@@ -23,6 +23,8 @@ use core::mem::MaybeUninit;
 #[cfg(target_arch = "x86_64")]
 mod depthwise_avx2;
 #[cfg(target_arch = "x86_64")]
+mod depthwise_avx512;
+#[cfg(target_arch = "x86_64")]
 mod elementwise_avx2;
 #[cfg(target_arch = "x86_64")]
 mod gemm_avx2;
@@ -32,7 +34,11 @@ mod gemm_vnni;
 mod gemm_x86;
 mod in_major;
 #[cfg(target_arch = "x86_64")]
+mod lut_vbmi;
+#[cfg(target_arch = "x86_64")]
 mod requant_avx2;
+#[cfg(target_arch = "x86_64")]
+mod requant_avx512;
 
 /// A buffer whose length does not match the kernel's shapes, or an impossible shape.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -174,14 +180,19 @@ impl Conv2d {
         Ok(())
     }
 
-    /// [`Conv2d::compute`] compiled for AVX2, with the depthwise kernel of [`depthwise_avx2`] for
-    /// channel counts that are multiples of 8.
+    /// [`Conv2d::compute`] compiled for AVX2, with the depthwise kernel of [`depthwise_avx512`] (or,
+    /// without AVX-512, [`depthwise_avx2`]) for channel counts that are multiples of 8.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn compute_avx2(&self, input: &[i8], weights: &[i8], bias: &[i32], requant: &[Requant], out: &mut [i8]) {
         let [_, _, c] = self.in_hwc;
         if self.groups == c && self.out_hwc[2] == c && c % requant_avx2::LANES == 0 {
-            depthwise_avx2::depthwise(self, input, weights, bias, requant, out);
+            if crate::cpu::has_avx512_vnni() {
+                // SAFETY: the CPU supports AVX-512 F, BW and VL (and VNNI), checked just above.
+                unsafe { depthwise_avx512::depthwise(self, input, weights, bias, requant, out) };
+            } else {
+                depthwise_avx2::depthwise(self, input, weights, bias, requant, out);
+            }
             return;
         }
         self.compute(input, weights, bias, requant, out);
@@ -769,10 +780,21 @@ fn global_avg_pool_sums(input: &[i8], c: usize, input_zp: i32, requant: Requant,
 /// `out[i] = lut[input[i] + 128]` (sigmoid, tanh, SiLU… tabulated at export).
 pub fn apply_lut(lut: &[i8; 256], input: &[i8], out: &mut [i8]) -> Result<(), KernelError> {
     check(input.len() == out.len(), "operand length")?;
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::has_avx512_vbmi() {
+        // SAFETY: the CPU supports AVX-512 F, BW and VBMI, checked just above.
+        unsafe { lut_vbmi::apply(lut, input, out) };
+        return Ok(());
+    }
+    apply_lut_portable(lut, input, out);
+    Ok(())
+}
+
+/// [`apply_lut`] on checked buffers, portable (the same bytes as the VBMI kernel).
+fn apply_lut_portable(lut: &[i8; 256], input: &[i8], out: &mut [i8]) {
     for (o, &x) in out.iter_mut().zip(input) {
         *o = lut[usize::from(x as u8 ^ 0x80)];
     }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -1035,21 +1057,36 @@ mod tests {
             assert_eq!(got, want, "mul of {n} by {period}");
             assert!(want.iter().any(|&v| v != want[0]));
         }
-        // Depthwise: the AVX2 kernel takes channel counts that are multiples of 8.
-        for (hwc, kernel, stride, pad) in [([24, 32, 8], 3, 1, 1), ([7, 9, 48], 3, 2, 1), ([3, 4, 16], 5, 1, 2)] {
+        // Depthwise: the vector kernels take channel counts that are multiples of 8 (16 a block with
+        // AVX-512, and a last 8); multipliers of ½ and above take the requantisation's 64-bit path.
+        let cases = [
+            ([24, 32, 8], 3, 1, 1, 2e-2),
+            ([7, 9, 48], 3, 2, 1, 2e-2),
+            ([3, 4, 16], 5, 1, 2, 2e-2),
+            ([5, 6, 24], 3, 1, 1, 2e-2),
+            ([4, 5, 40], 5, 2, 2, 3.0),
+        ];
+        for (hwc, kernel, stride, pad, m_max) in cases {
             let c = hwc[2];
-            let p = Conv2d { input_zp: 9, output_zp: -7, act_min: -128, ..conv(hwc, c, kernel, stride, pad, c) };
+            let p = Conv2d { input_zp: 9, output_zp: -7, act_min: -120, ..conv(hwc, c, kernel, stride, pad, c) };
             let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
             let w: std::vec::Vec<i8> = (0..p.weight_len()).map(|_| rng.i8()).collect();
             let bias: std::vec::Vec<i32> = (0..c).map(|_| rng.i8() as i32 * 50).collect();
             let rq: std::vec::Vec<Requant> =
-                (0..c).map(|_| Requant::from_real(rng.uniform(1e-3, 2e-2)).unwrap()).collect();
+                (0..c).map(|_| Requant::from_real(rng.uniform(1e-3, m_max)).unwrap()).collect();
             let len = p.out_hwc.iter().product();
             let (mut want, mut got) = (std::vec![0i8; len], std::vec![0i8; len]);
             p.compute(&x, &w, &bias, &rq, &mut want);
             p.run(&x, &w, &bias, &rq, &mut got).unwrap();
             assert_eq!(got, want, "depthwise {hwc:?} k{kernel} s{stride} p{pad}");
             assert!(want.iter().any(|&v| v != want[0]));
+            #[cfg(target_arch = "x86_64")]
+            if crate::cpu::has_avx2() {
+                got.fill(0);
+                // SAFETY: the CPU supports AVX2, checked just above.
+                unsafe { depthwise_avx2::depthwise(&p, &x, &w, &bias, &rq, &mut got) };
+                assert_eq!(got, want, "depthwise {hwc:?} k{kernel} s{stride} p{pad}, AVX2");
+            }
         }
     }
 
@@ -1236,6 +1273,23 @@ mod tests {
         let src = d;
         apply_lut(&lut, &src, &mut d).unwrap();
         assert_eq!(d, [127, 1, 0, -5, -127]);
+    }
+
+    #[test]
+    fn lut_gives_the_same_bytes_portable_and_vectorised() {
+        let mut rng = Rng(21);
+        let lut: [i8; 256] = core::array::from_fn(|_| rng.i8());
+        // Every input value, lengths below, at and past a 64-byte vector.
+        for n in [0, 1, 63, 64, 65, 256, 1000] {
+            let x: Vec<i8> = (0..n).map(|k| if k < 256 { (k as u8) as i8 } else { rng.i8() }).collect();
+            let (mut want, mut got) = (std::vec![0i8; n], std::vec![0i8; n]);
+            apply_lut_portable(&lut, &x, &mut want);
+            apply_lut(&lut, &x, &mut got).unwrap();
+            assert_eq!(got, want, "{n} bytes");
+            assert!(want.iter().zip(&x).all(|(&o, &v)| o == lut[usize::from(v as u8 ^ 0x80)]));
+        }
+        let mut short = [0i8; 3];
+        assert_eq!(apply_lut(&lut, &[0; 4], &mut short), Err(KernelError { what: "operand length" }));
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! `(bias − zp·Σw) + Σ x·w`, wrapping alike. The weights, stored `[in][out]`, are interleaved four
 //! input rows at a time into the `[out][4]` bytes the instruction reads; rows past the last input
 //! channel are zero, so whatever pads the staged pixels contributes nothing. The int32 sums are
-//! requantised 8 channels at a time by the AVX2 [`requantise`].
+//! requantised 16 channels at a time by [`requantise16`] where both halves take the int32 path, else
+//! 8 at a time by the AVX2 [`requantise`].
 
 use core::arch::x86_64::{
     __m128i, __m512i, _mm_maskz_loadu_epi8, _mm_setzero_si128, _mm_unpackhi_epi8, _mm_unpackhi_epi16,
@@ -22,6 +23,7 @@ use core::mem::MaybeUninit;
 use super::MAX_PATCH;
 use super::gemm_avx2::Output;
 use super::requant_avx2::{LANES, requantise};
+use super::requant_avx512::{Requant16, requantise16};
 use crate::quant::to_i8;
 
 /// Pixels per register block.
@@ -72,8 +74,17 @@ pub(super) fn pointwise_pixels<const R: usize>(
         // SAFETY: a masked load of the `lanes ≤ oc − ob` biases at `ob` (the rest are not read).
         let b = unsafe { _mm512_maskz_loadu_epi32(mask, bias.as_ptr().add(ob)) };
         let offset = _mm512_sub_epi32(b, _mm512_mullo_epi32(sum_w, _mm512_set1_epi32(zp + 128)));
+        let (lo, hi) = (q.blocks.get(ob / LANES), q.blocks.get(ob / LANES + 1));
+        let rq16 = match (lo, hi) {
+            (Some(lo), Some(hi)) if lanes == BLOCK => Requant16::new(lo, hi, &q.range),
+            _ => None,
+        };
         for (p, a) in acc.iter().enumerate() {
             let sums = _mm512_add_epi32(*a, offset);
+            if let Some(rq16) = &rq16 {
+                requantise16(sums, rq16, &mut out[p * oc + ob..]);
+                continue;
+            }
             let halves = [_mm512_castsi512_si256(sums), _mm512_extracti64x4_epi64::<1>(sums)];
             for (h, half) in halves.into_iter().enumerate() {
                 let o0 = ob + h * LANES;

@@ -31,11 +31,11 @@ pub(super) const LANES: usize = 8;
 /// yields 0 as `to_i8` does.
 #[derive(Clone, Copy)]
 pub(super) struct RequantBlock {
-    multiplier: [__m256i; 2],
-    round: [__m256i; 2],
+    pub(super) multiplier: [__m256i; 2],
+    pub(super) round: [__m256i; 2],
     right: [__m256i; 2],
     sign: [__m256i; 2],
-    right_less_32: __m256i,
+    pub(super) right_less_32: __m256i,
     /// Whether every shift is at least 32 (the int32 path).
     narrow: bool,
 }
@@ -43,15 +43,15 @@ pub(super) struct RequantBlock {
 /// The output zero point and clamp of a layer, in the vector forms [`requantise`] needs.
 #[derive(Clone, Copy)]
 pub(super) struct OutputRange {
-    zero_point: __m256i,
+    pub(super) zero_point: __m256i,
     /// `act_min` and `act_max` in every 32-bit lane.
-    min: __m256i,
-    max: __m256i,
+    pub(super) min: __m256i,
+    pub(super) max: __m256i,
     /// `act_min − zp` and `act_max − zp` in every 64-bit lane.
     lo: __m256i,
     hi: __m256i,
     /// Whether `[act_min, act_max]` is narrower than int8's range.
-    clamps: bool,
+    pub(super) clamps: bool,
 }
 
 impl OutputRange {
