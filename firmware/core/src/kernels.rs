@@ -1150,7 +1150,15 @@ mod tests {
     #[test]
     fn pointwise_with_transposed_weights_equals_the_conv() {
         let mut rng = Rng(7);
-        for (hwc, oc) in [([3, 5, 8], 48), ([3, 2, 5], 37), ([2, 2, 130], 7), ([4, 1, 1], 3)] {
+        // Multipliers of ½ and above take the requantisation's 64-bit path.
+        let cases = [
+            ([3, 5, 8], 48, 1e-2),
+            ([3, 2, 5], 37, 1e-2),
+            ([2, 2, 130], 7, 1e-2),
+            ([4, 1, 1], 3, 1e-2),
+            ([3, 3, 20], 32, 3.0),
+        ];
+        for (hwc, oc, m_max) in cases {
             let p = Conv2d { input_zp: -17, output_zp: 4, act_min: -90, ..conv(hwc, oc, 1, 1, 0, 1) };
             let ic = hwc[2];
             let x: std::vec::Vec<i8> = (0..hwc.iter().product::<usize>()).map(|_| rng.i8()).collect();
@@ -1158,7 +1166,7 @@ mod tests {
             let w_io: std::vec::Vec<i8> = (0..ic * oc).map(|k| w[(k % oc) * ic + k / oc]).collect();
             let bias: std::vec::Vec<i32> = (0..oc).map(|_| rng.i8() as i32 * 100).collect();
             let rq: std::vec::Vec<Requant> =
-                (0..oc).map(|_| Requant::from_real(rng.uniform(1e-3, 1e-2)).unwrap()).collect();
+                (0..oc).map(|_| Requant::from_real(rng.uniform(1e-3, m_max)).unwrap()).collect();
             let mut want = std::vec![0i8; hwc[0] * hwc[1] * oc];
             p.run(&x, &w, &bias, &rq, &mut want).unwrap();
             let pw = Pointwise {
