@@ -47,6 +47,25 @@ impl<'a> Output<'a> {
         let blocks = stage(requant, slots);
         Self { requant, blocks, range: OutputRange::new(zero_point, min, max), zero_point, min, max }
     }
+
+    /// `(ic, oc)` of the product of `rows ≤ max_rows` pixels `x` by the `[ic][oc]` weights `w`, the
+    /// `oc` biases `bias` and this requantisation, into `out`: `None` unless every length agrees and
+    /// `0 < ic ≤ MAX_PATCH`.
+    pub(super) fn shapes(
+        &self,
+        rows: usize,
+        max_rows: usize,
+        x: &[i8],
+        w: &[i8],
+        bias: &[i32],
+        out: &[i8],
+    ) -> Option<(usize, usize)> {
+        let ic = x.len() / rows.max(1);
+        let oc = bias.len();
+        let lengths_ok = x.len() == rows * ic && w.len() == ic * oc && out.len() == rows * oc;
+        (rows <= max_rows && lengths_ok && self.requant.len() == oc && (1..=MAX_PATCH).contains(&ic))
+            .then_some((ic, oc))
+    }
 }
 
 /// Writes `out[p·oc + o]`, the requantised `bias[o] + Σ_i (x[p·ic + i] − zp) · w[i·oc + o]`, for the
@@ -62,12 +81,7 @@ pub(super) fn pointwise_pixels<const R: usize>(
     q: Output<'_>,
     out: &mut [i8],
 ) {
-    let ic = x.len() / R.max(1);
-    let oc = bias.len();
-    let shapes_ok = R <= PIXELS && x.len() == R * ic && w.len() == ic * oc && q.requant.len() == oc;
-    if !(shapes_ok && (1..=MAX_PATCH).contains(&ic) && out.len() == R * oc) {
-        return;
-    }
+    let Some((ic, oc)) = q.shapes(R, PIXELS, x, w, bias, out) else { return };
     // Each pixel's `x − zp` as int16, 16 channels a vector (a zero past the last channel, so an odd
     // last channel pairs with 0); channels 2j and 2j + 1 form the u32 that `vpmaddwd` broadcasts.
     // Only the first `pairs` u32 of a row are written and read, so the buffer is never zeroed.

@@ -45,12 +45,7 @@ pub(super) fn pointwise_pixels<const R: usize>(
     q: Output<'_>,
     out: &mut [i8],
 ) {
-    let ic = x.len() / R.max(1);
-    let oc = bias.len();
-    let shapes_ok = R <= PIXELS && x.len() == R * ic && w.len() == ic * oc && q.requant.len() == oc;
-    if !(shapes_ok && (1..=MAX_PATCH).contains(&ic) && out.len() == R * oc) {
-        return;
-    }
+    let Some((ic, oc)) = q.shapes(R, PIXELS, x, w, bias, out) else { return };
     let quads = ic.div_ceil(4);
     let mut xs = [[MaybeUninit::<u32>::uninit(); MAX_PATCH / 4]; R];
     for (row, px) in xs.iter_mut().zip(x.chunks_exact(ic)) {
