@@ -42,8 +42,8 @@ impl Gemm {
     }
 
     /// Writes `out[p·oc + o]`, the requantised `bias[o] + Σ_i (x[p·ic + i] − zp) · w[i·oc + o]`, for
-    /// the `out.len() / oc` pixels of `x` (at most [`Gemm::pixels`]; `ic = x.len() / pixels`); does
-    /// nothing for shapes the kernels reject (see [`gemm_avx2::pointwise_pixels`]).
+    /// the `rows = out.len() / oc` pixels of `x` (at most [`Gemm::pixels`]; `ic = x.len() / rows`);
+    /// does nothing for shapes the kernels reject (see [`gemm_avx2::pointwise_pixels`]).
     pub(super) fn pixels_of(self, x: &[i8], zp: i32, w: &[i8], bias: &[i32], q: Output<'_>, out: &mut [i8]) {
         let oc = bias.len().max(1);
         let rows = out.len() / oc;
