@@ -154,6 +154,7 @@ mod tests {
                     crash_causes: Default::default(),
                     flight_out_of_view: None,
                     feature_gap_l1: None,
+                    median_closest_pass_m: None,
                 }
             })
             .collect();

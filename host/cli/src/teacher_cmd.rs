@@ -197,14 +197,16 @@ fn eval_bar(runs: usize) -> ProgressBar {
     crate::pipeline::progress_bar(runs, "eval {bar:30} {pos}/{len} runs [{elapsed}]")
 }
 
-/// One line per density: success, runs, mean velocity, crash causes.
+/// One line per density: success, runs, mean velocity, crash causes, flight out of view, closest pass.
 pub fn summary_lines(r: &eval::EvalReport) -> String {
     r.per_density
         .iter()
         .map(|s| {
             let gap = s.feature_gap_l1.map_or(String::new(), |g| format!(", feature gap |h_S − F̂_S(o)| {g:.4}"));
+            let pass =
+                s.median_closest_pass_m.map_or(String::new(), |d| format!(", closest pass (median of successes) {d:.2} m"));
             format!(
-                "δ = {}: success {} ({} runs, 95 % interval), mean velocity {:.2} m/s, crashes {:?}, flight out of the camera's view {}{gap}\n",
+                "δ = {}: success {} ({} runs, 95 % interval), mean velocity {:.2} m/s, crashes {:?}, flight out of the camera's view {}{pass}{gap}\n",
                 s.density_per_m2,
                 s.success_text(),
                 s.runs,

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
+use evpilot_sim::forest::Forest;
 use evpilot_sim::math::Quat;
 use evpilot_sim::plot::{Flight, top_down_svg};
 use evpilot_sim::testset::{self, TestForest};
@@ -135,6 +136,10 @@ pub struct RunResult {
     /// An event student's feature gap along the flight ([`Flown::feature_gap_l1`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub feature_gap_l1: Option<f64>,
+    /// The flight's closest pass ([`closest_pass_m`]; `None` in files written before it was measured,
+    /// or when no tree came within [`CLOSEST_PASS_RANGE_M`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closest_pass_m: Option<f64>,
 }
 
 /// Horizontal speed above which a step's direction of flight counts for the camera's view, m/s.
@@ -161,6 +166,20 @@ pub fn flight_out_of_view(samples: &[Sample], hfov_deg: f64) -> (u32, u32) {
     (fast, out)
 }
 
+/// Trees farther than this from every point of a flight do not count for its closest pass, m.
+pub const CLOSEST_PASS_RANGE_M: f64 = 5.0;
+
+/// The smallest horizontal distance from the quadrotor's centre to a tree surface along a flight, m:
+/// exact on the straight segments between consecutive samples (heights ignored); `None` if no tree
+/// came within [`CLOSEST_PASS_RANGE_M`]. A flight that ends in a tree passes at most its collision
+/// radius from it; how close the successful flights pass is how much margin a policy keeps.
+pub fn closest_pass_m(forest: &Forest, samples: &[Sample]) -> Option<f64> {
+    samples
+        .windows(2)
+        .filter_map(|w| forest.sweep_clearance_m(w[0].pos_world_m, w[1].pos_world_m, CLOSEST_PASS_RANGE_M))
+        .min_by(f64::total_cmp)
+}
+
 /// Summary of the runs at one density.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DensitySummary {
@@ -182,6 +201,9 @@ pub struct DensitySummary {
     /// Mean over the runs of [`RunResult::feature_gap_l1`] (`None` for policies without one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub feature_gap_l1: Option<f64>,
+    /// Median [`RunResult::closest_pass_m`] of the successful runs, m (`None` if none has one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub median_closest_pass_m: Option<f64>,
 }
 
 /// Everything one evaluation produced.
@@ -216,7 +238,7 @@ impl From<(Vec<Sample>, EpisodeStats)> for Flown {
     }
 }
 
-/// How one case is flown.
+/// How one case is flown: in the scenario given (whose forest the plots and the closest pass use).
 pub type FlyFn<'a> = dyn Fn(&EvalCase, Scenario) -> Result<Flown, LearnError> + Sync + 'a;
 
 /// Flies every case with `fly` in parallel; writes `runNN.csv` and `runNN.svg` into `out_dir` if given.
@@ -240,10 +262,10 @@ pub fn evaluate_with(
         .map(|case| {
             one_torch_thread_here();
             let scenario = case.scenario(model);
-            let forest = out_dir.map(|_| scenario.forest.clone());
+            let forest = scenario.forest.clone();
             let Flown { samples, stats, feature_gap_l1 } = fly(case, scenario)?;
             let (fast_steps, out_of_view_steps) = flight_out_of_view(&samples, hfov_deg);
-            if let (Some(dir), Some(forest)) = (out_dir, forest) {
+            if let Some(dir) = out_dir {
                 write_run(dir, case, &forest, &samples, &stats)?;
             }
             on_done();
@@ -259,6 +281,7 @@ pub fn evaluate_with(
                 fast_steps,
                 out_of_view_steps,
                 feature_gap_l1,
+                closest_pass_m: closest_pass_m(&forest, &samples),
             })
         })
         .collect::<Result<Vec<_>, LearnError>>()?;
@@ -304,7 +327,7 @@ pub fn evaluate_policy(
 fn write_run(
     dir: &Path,
     case: &EvalCase,
-    forest: &evpilot_sim::forest::Forest,
+    forest: &Forest,
     samples: &[Sample],
     stats: &EpisodeStats,
 ) -> Result<(), LearnError> {
@@ -342,9 +365,18 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
                 crash_causes,
                 flight_out_of_view: out_of_view_share(rs.iter().copied()),
                 feature_gap_l1: mean_feature_gap(rs.iter().copied()),
+                median_closest_pass_m: median(rs.iter().filter(|r| r.success).filter_map(|r| r.closest_pass_m)),
             }
         })
         .collect()
+}
+
+/// The median of `values` (the mean of the middle two for an even count; `None` if empty).
+fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let mut v: Vec<f64> = values.collect();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    (n > 0).then(|| 0.5 * (v[(n - 1) / 2] + v[n / 2]))
 }
 
 /// Mean feature gap of those of `runs` that have one (`None` if none has).
@@ -502,17 +534,18 @@ impl EvalReport {
         let _ = writeln!(
             m,
             "| δ [trees/m²] | Runs | Success rate (95 % interval) | Mean velocity [m/s] | Mean distance before crash [m] \
-             | Crash causes | Flight out of the camera's view |"
+             | Crash causes | Flight out of the camera's view | Closest pass, successes (median) [m] |"
         );
-        let _ = writeln!(m, "|---|---|---|---|---|---|---|");
+        let _ = writeln!(m, "|---|---|---|---|---|---|---|---|");
         for s in &self.per_density {
             let dist = s.mean_distance_before_crash_m.map_or("–".to_owned(), |d| format!("{d:.1}"));
             let causes: Vec<String> = s.crash_causes.iter().map(|(k, v)| format!("{k} {v}")).collect();
             let causes = if causes.is_empty() { "–".to_owned() } else { causes.join(", ") };
             let view = percent(s.flight_out_of_view);
+            let pass = s.median_closest_pass_m.map_or("–".to_owned(), |d| format!("{d:.2}"));
             let _ = writeln!(
                 m,
-                "| {} | {} | {} | {:.2} | {dist} | {causes} | {view} |",
+                "| {} | {} | {} | {:.2} | {dist} | {causes} | {view} | {pass} |",
                 s.density_per_m2,
                 s.runs,
                 s.success_text(),
@@ -529,12 +562,14 @@ impl EvalReport {
         }
         let _ = writeln!(
             m,
-            "\n| Run | δ | Seed | End | Progress [m] | Mean speed [m/s] | Steps |\n|---|---|---|---|---|---|---|"
+            "\n| Run | δ | Seed | End | Progress [m] | Mean speed [m/s] | Steps | Closest pass [m] |\n\
+             |---|---|---|---|---|---|---|---|"
         );
         for r in &self.runs {
+            let pass = r.closest_pass_m.map_or("–".to_owned(), |d| format!("{d:.2}"));
             let _ = writeln!(
                 m,
-                "| {} | {} | {} | {} | {:.1} | {:.2} | {} |",
+                "| {} | {} | {} | {} | {:.1} | {:.2} | {} | {pass} |",
                 r.index, r.density_per_m2, r.seed, r.end, r.progress_m, r.mean_speed_mps, r.steps
             );
         }
@@ -568,7 +603,7 @@ impl EvalReport {
 mod tests {
     use super::*;
     use evpilot_sim::SimConfig;
-    use evpilot_sim::forest::{Forest, Tree};
+    use evpilot_sim::forest::Tree;
 
     /// Flies straight along +x at the commanded speed with a P controller on velocity and height
     /// (the scripted reference controller without steering).
@@ -612,6 +647,7 @@ mod tests {
             crash_causes: BTreeMap::new(),
             flight_out_of_view: None,
             feature_gap_l1: None,
+            median_closest_pass_m: None,
         };
         assert_eq!(s.success_text(), "0.40 (0.17–0.69)");
         assert_eq!(s.successes(), 4);
@@ -695,6 +731,52 @@ mod tests {
     }
 
     #[test]
+    fn the_closest_pass_is_the_gap_to_the_nearest_tree_surface_beside_a_straight_flight() {
+        let model = EnvModel::new(SimConfig::default()).unwrap();
+        let [x, y, _] = model.start_position();
+        let flown = |trees: Vec<Tree>| {
+            let mut scenario = EvalCase { index: 0, density_per_m2: 0.04, seed: 1 }.scenario(&model);
+            scenario.forest = Forest::from_trees(&model.cfg.world, trees);
+            let forest = scenario.forest.clone();
+            let mut env = Env::new(model.clone(), scenario);
+            let samples = env.fly(straight().as_mut()).unwrap();
+            (closest_pass_m(&forest, &samples), samples)
+        };
+        let (none, _) = flown(Vec::new());
+        assert_eq!(none, None);
+        // Trees 2 m and 3 m beside the path (surfaces 1.5 m and 2.6 m away), one 7.5 m away (past the
+        // range); the straight flight's lateral drift, measured, is what separates the gap from 1.5 m.
+        let (near, samples) = flown(vec![
+            Tree { x_m: x + 15.0, y_m: y + 2.0, radius_m: 0.5 },
+            Tree { x_m: x + 25.0, y_m: y - 3.0, radius_m: 0.4 },
+            Tree { x_m: x + 20.0, y_m: y + 8.0, radius_m: 0.5 },
+        ]);
+        let drift_m = samples.iter().map(|s| (s.pos_world_m[1] - y).abs()).fold(0.0, f64::max);
+        let near = near.unwrap();
+        assert!(drift_m < 0.3 && (near - 1.5).abs() <= drift_m + 1e-9, "{near} m, drift {drift_m} m");
+        let (far, _) = flown(vec![Tree { x_m: x + 20.0, y_m: y + 8.0, radius_m: 0.5 }]);
+        assert_eq!(far, None);
+        let (hit, _) = flown(vec![Tree { x_m: x + 15.0, y_m: y, radius_m: 0.5 }]);
+        assert!(hit.unwrap() <= model.cfg.quad.collision_radius_m, "{hit:?}");
+    }
+
+    #[test]
+    fn summary_takes_the_median_closest_pass_of_the_successes() {
+        let run = |success: bool, pass: Option<f64>| RunResult {
+            density_per_m2: 0.04,
+            success,
+            end: if success { "success" } else { "tree" }.into(),
+            closest_pass_m: pass,
+            ..Default::default()
+        };
+        let runs =
+            [run(true, Some(2.0)), run(true, Some(0.5)), run(false, Some(0.1)), run(true, None), run(true, Some(1.0))];
+        assert_eq!(summarise(&runs)[0].median_closest_pass_m, Some(1.0));
+        assert_eq!(summarise(&runs[..2])[0].median_closest_pass_m, Some(1.25));
+        assert_eq!(summarise(&runs[2..4])[0].median_closest_pass_m, None);
+    }
+
+    #[test]
     fn parallel_flights_use_one_torch_thread_and_the_caller_keeps_its_own() {
         let model = EnvModel::new(SimConfig::default()).unwrap();
         let before = tch::get_num_threads();
@@ -724,6 +806,7 @@ mod tests {
             fast_steps: 8,
             out_of_view_steps: if d == 0.05 { 2 } else { 0 },
             feature_gap_l1: (d == 0.05).then_some(progress_m / 100.0),
+            closest_pass_m: None,
         };
         let runs = [run(0.05, "tree", false, 10.0), run(0.04, "success", true, 41.0), run(0.05, "ground", false, 20.0)];
         let s = summarise(&runs);

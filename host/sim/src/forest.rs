@@ -145,6 +145,19 @@ impl Forest {
         let path = sweep_box(p0, p1, radius_m);
         sweep_hits(self.tree_rows_in_box(path.min_m, path.max_m).flatten(), p0, p1, radius_m)
     }
+
+    /// The smallest horizontal distance from the segment `p0 → p1` (world, m) to a tree surface, among
+    /// the trees whose surface comes within `range_m` of it; `None` if none does. Exact, heights
+    /// ignored; negative when the segment enters a tree.
+    pub fn sweep_clearance_m(&self, p0: [f64; 3], p1: [f64; 3], range_m: f64) -> Option<f64> {
+        let path = sweep_box(p0, p1, range_m);
+        let segment = SegmentXy::new(p0, p1);
+        self.tree_rows_in_box(path.min_m, path.max_m)
+            .flatten()
+            .map(|tree| segment.axis_distance_sq_m2(tree).sqrt() - tree.radius_m)
+            .filter(|&gap_m| gap_m < range_m)
+            .min_by(f64::total_cmp)
+    }
 }
 
 /// The box (world, m) swept by the horizontal disc of radius `radius_m` moving on `p0 → p1`: a tree
@@ -156,17 +169,37 @@ pub fn sweep_box(p0: [f64; 3], p1: [f64; 3], radius_m: f64) -> BoxXy {
 /// [`Forest::sweep_hits_tree`] over the given trees (which must include every tree whose centre lies
 /// in [`sweep_box`] grown by its radius, e.g. the trees of a [`crate::nearby::NearbyTrees`]).
 pub fn sweep_hits<'t>(trees: impl IntoIterator<Item = &'t Tree>, p0: [f64; 3], p1: [f64; 3], radius_m: f64) -> bool {
-    let [ax_m, ay_m] = [p0[0], p0[1]];
-    let [sx_m, sy_m] = [p1[0] - ax_m, p1[1] - ay_m];
-    let len_sq_m2 = sx_m * sx_m + sy_m * sy_m;
+    let segment = SegmentXy::new(p0, p1);
     trees.into_iter().any(|tree| {
-        let (cx_m, cy_m) = (tree.x_m - ax_m, tree.y_m - ay_m);
-        // Parameter of the point of the segment closest to the axis, clamped to the segment.
-        let s = if len_sq_m2 > 0.0 { ((cx_m * sx_m + cy_m * sy_m) / len_sq_m2).clamp(0.0, 1.0) } else { 0.0 };
-        let (ex_m, ey_m) = (cx_m - s * sx_m, cy_m - s * sy_m);
         let reach_m = tree.radius_m + radius_m;
-        ex_m * ex_m + ey_m * ey_m < reach_m * reach_m
+        segment.axis_distance_sq_m2(tree) < reach_m * reach_m
     })
+}
+
+/// The horizontal projection of a straight segment `p0 → p1` (world, m).
+#[derive(Clone, Copy, Debug)]
+struct SegmentXy {
+    start_m: [f64; 2],
+    step_m: [f64; 2],
+    len_sq_m2: f64,
+}
+
+impl SegmentXy {
+    fn new(p0: [f64; 3], p1: [f64; 3]) -> Self {
+        let step_m = [p1[0] - p0[0], p1[1] - p0[1]];
+        Self { start_m: [p0[0], p0[1]], step_m, len_sq_m2: step_m[0] * step_m[0] + step_m[1] * step_m[1] }
+    }
+
+    /// Squared distance from `tree`'s axis to the segment, m² (exact: the closest point of the
+    /// segment, not of its line).
+    fn axis_distance_sq_m2(&self, tree: &Tree) -> f64 {
+        let [sx_m, sy_m] = self.step_m;
+        let (cx_m, cy_m) = (tree.x_m - self.start_m[0], tree.y_m - self.start_m[1]);
+        // Parameter of the point of the segment closest to the axis, clamped to the segment.
+        let s = if self.len_sq_m2 > 0.0 { ((cx_m * sx_m + cy_m * sy_m) / self.len_sq_m2).clamp(0.0, 1.0) } else { 0.0 };
+        let (ex_m, ey_m) = (cx_m - s * sx_m, cy_m - s * sy_m);
+        ex_m * ex_m + ey_m * ey_m
+    }
 }
 
 /// Uniform grid in CSR layout: the trees of cell `c = iy · nx + ix` are
@@ -525,5 +558,40 @@ mod tests {
             hits += usize::from(brute);
         }
         assert!(hits > 100 && hits < 1900, "test scenes should mix hits and misses: {hits}");
+    }
+
+    #[test]
+    fn sweep_clearance_is_the_closest_surface_of_a_densely_sampled_segment() {
+        let f = forest(4, 0.2, 0.0, [50.0, 50.0]);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (range_m, samples) = (0.5, 4000);
+        let mut found = 0;
+        for _ in 0..500 {
+            let a = [rng.random_range(0.0..100.0), rng.random_range(0.0..100.0), 1.0];
+            let len_m = rng.random_range(0.0..3.0);
+            let psi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let b = [a[0] + len_m * psi.cos(), a[1] + len_m * psi.sin(), 1.0];
+            // Trees farther from the start than the segment, the range and the largest radius cannot count.
+            let reach_m = len_m + range_m + f.max_tree_radius_m();
+            let trees: Vec<&Tree> = f.trees().iter().filter(|t| (t.x_m - a[0]).hypot(t.y_m - a[1]) < reach_m).collect();
+            let sampled = (0..=samples)
+                .flat_map(|i| {
+                    let s = f64::from(i) / f64::from(samples);
+                    let p = [a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1])];
+                    trees.iter().map(move |t| (p[0] - t.x_m).hypot(p[1] - t.y_m) - t.radius_m)
+                })
+                .fold(f64::INFINITY, f64::min);
+            // Sampled points lie at most half a spacing from the segment's closest point.
+            let tol_m = 0.5 * len_m / f64::from(samples) + 1e-9;
+            match f.sweep_clearance_m(a, b, range_m) {
+                Some(gap_m) => {
+                    assert!(gap_m <= sampled + 1e-9 && sampled - gap_m <= tol_m, "{a:?} → {b:?}: {gap_m} vs {sampled}");
+                    assert!(gap_m < range_m);
+                    found += 1;
+                }
+                None => assert!(sampled >= range_m - tol_m, "{a:?} → {b:?}: missed a tree {sampled} m away"),
+            }
+        }
+        assert!(found > 100 && found < 500, "test scenes should mix near and far trees: {found}");
     }
 }
