@@ -362,14 +362,14 @@ fn report(
 }
 
 /// The summary table of `reports`: success with its 95 % interval and mean velocity per test density,
-/// and the share of fast flight out of the camera's view.
+/// the share of fast flight out of the camera's view and the median closest pass of the successes.
 fn summary_table<'a>(r: &mut String, reports: impl Iterator<Item = &'a EvalReport>) {
     let _ = writeln!(
         r,
         "| Method | Success δ=0.04 (95 % interval) | Mean vel. δ=0.04 [m/s] | Success δ=0.05 (95 % interval) \
-         | Mean vel. δ=0.05 [m/s] | Flight out of the camera's view |"
+         | Mean vel. δ=0.05 [m/s] | Flight out of the camera's view | Closest pass, successes (median) [m] |"
     );
-    let _ = writeln!(r, "|---|---|---|---|---|---|");
+    let _ = writeln!(r, "|---|---|---|---|---|---|---|");
     for report in reports {
         let mut row = format!("| {} ", report.policy);
         for d in TEST_DENSITIES_PER_M2 {
@@ -380,7 +380,8 @@ fn summary_table<'a>(r: &mut String, reports: impl Iterator<Item = &'a EvalRepor
                 None => row.push_str("| – | – "),
             }
         }
-        let _ = writeln!(r, "{row}| {} |", eval::percent(report.flight_out_of_view()));
+        let pass = report.median_closest_pass_m().map_or("–".to_owned(), |d| format!("{d:.2}"));
+        let _ = writeln!(r, "{row}| {} | {pass} |", eval::percent(report.flight_out_of_view()));
     }
 }
 

@@ -259,6 +259,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     let report = std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap();
     assert!(report.contains("| PPO state teacher |"), "{report}");
     assert!(report.contains("| scripted hover-and-go (reference"), "{report}");
+    assert!(report.contains("| Closest pass, successes (median) [m] |"), "{report}");
     assert!(report.contains("via MSP + simulated FC"), "{report}");
     assert_eq!(report.matches("| 19 | 0.05 |").count(), 9, "per-forest rows for the nine evaluations");
     assert!(report.contains("| BC+DAgger (online rendering) |") && report.contains("| DAgger (online rendering) |"));

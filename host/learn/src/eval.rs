@@ -365,15 +365,16 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
                 crash_causes,
                 flight_out_of_view: out_of_view_share(rs.iter().copied()),
                 feature_gap_l1: mean_feature_gap(rs.iter().copied()),
-                median_closest_pass_m: median(rs.iter().filter(|r| r.success).filter_map(|r| r.closest_pass_m)),
+                median_closest_pass_m: successes_median_pass(rs.iter().copied()),
             }
         })
         .collect()
 }
 
-/// The median of `values` (the mean of the middle two for an even count; `None` if empty).
-fn median(values: impl Iterator<Item = f64>) -> Option<f64> {
-    let mut v: Vec<f64> = values.collect();
+/// The median closest pass of the successful `runs` that have one: the mean of the middle two for
+/// an even count; `None` if none has one.
+fn successes_median_pass<'a>(runs: impl Iterator<Item = &'a RunResult>) -> Option<f64> {
+    let mut v: Vec<f64> = runs.filter(|r| r.success).filter_map(|r| r.closest_pass_m).collect();
     v.sort_by(f64::total_cmp);
     let n = v.len();
     (n > 0).then(|| 0.5 * (v[(n - 1) / 2] + v[n / 2]))
@@ -520,6 +521,11 @@ impl EvalReport {
     /// Fraction of all runs' fast steps flown outside the camera's view (`None` without fast steps).
     pub fn flight_out_of_view(&self) -> Option<f64> {
         out_of_view_share(self.runs.iter())
+    }
+
+    /// Median closest pass of all successful runs, m (`None` if none has one).
+    pub fn median_closest_pass_m(&self) -> Option<f64> {
+        successes_median_pass(self.runs.iter())
     }
 
     /// Success rate and mean velocity at `density` (the paper's table cells), if it was evaluated.
@@ -774,6 +780,13 @@ mod tests {
         assert_eq!(summarise(&runs)[0].median_closest_pass_m, Some(1.0));
         assert_eq!(summarise(&runs[..2])[0].median_closest_pass_m, Some(1.25));
         assert_eq!(summarise(&runs[2..4])[0].median_closest_pass_m, None);
+        let mut at_05 = run(true, Some(0.7));
+        at_05.density_per_m2 = 0.05;
+        let all = [&runs[..], &[at_05]].concat();
+        let report =
+            EvalReport { policy: "p".into(), command_speed_mps: 10.0, per_density: summarise(&all), runs: all };
+        assert_eq!(report.median_closest_pass_m(), Some(0.85), "over both densities");
+        assert_eq!(report.per_density[1].median_closest_pass_m, Some(0.7));
     }
 
     #[test]
