@@ -1,8 +1,8 @@
 //! `evpilot compare`: two policies' evaluations side by side, each pooled over any number of
 //! `evpilot eval` outputs (e.g. one per training seed), as a markdown table: every input's success
 //! rate per density, the pooled rates with their Wilson intervals, the difference with Newcombe's
-//! interval and, where both flew the same forests, the forests only one of them flew through with the
-//! exact McNemar test on them.
+//! interval, where both flew the same forests, the forests only one of them flew through with the
+//! exact McNemar test on them, and each policy's median closest pass over its successful flights.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -121,6 +121,20 @@ fn table(name_a: &str, a: &[(String, EvalReport)], name_b: &str, b: &[(String, E
         }
         t.push('\n');
     }
+    let pass = |reports: &[(String, EvalReport)], d: f64| {
+        eval::successes_median_pass(
+            reports.iter().flat_map(|(_, r)| r.runs.iter().filter(move |x| x.density_per_m2 == d)),
+        )
+    };
+    let passes: Vec<_> = ds.iter().map(|&d| (pass(a, d), pass(b, d))).collect();
+    if passes.iter().any(|p| p.0.is_some() || p.1.is_some()) {
+        let _ = write!(t, "| Closest pass of the successes, median: {name_a} / {name_b} [m] |");
+        let m = |x: Option<f64>| x.map_or("–".to_owned(), |v| format!("{v:.2}"));
+        for &(pa, pb) in &passes {
+            let _ = write!(t, " {} / {} |", m(pa), m(pb));
+        }
+        t.push('\n');
+    }
     t
 }
 
@@ -183,5 +197,25 @@ mod tests {
         let md = table("a", &a[..1], "c", &c);
         assert!(md.contains("δ = 0.05") && md.contains("| – |"), "{md}");
         assert_eq!(paired(&a[..1], &c, 0.05), None, "a flew no forest at 0.05");
+        assert!(!md.contains("Closest pass"), "no closest passes in the inputs: {md}");
+    }
+
+    #[test]
+    fn the_closest_pass_row_pools_each_sides_successes() {
+        let (t, f) = (true, false);
+        let with_passes = |mut r: (String, EvalReport), passes: &[f64]| {
+            for (run, &p) in r.1.runs.iter_mut().zip(passes) {
+                run.closest_pass_m = Some(p);
+            }
+            r
+        };
+        let a = [
+            with_passes(report(&[(0.04, &[t, t, f])]), &[0.8, 0.6, 0.1]),
+            with_passes(report(&[(0.04, &[t, f, f])]), &[0.3, 0.2, 0.1]),
+        ];
+        let b = [report(&[(0.04, &[t, t, t])]), report(&[(0.04, &[t, t, t])])];
+        let md = table("a", &a, "b", &b);
+        // a's successes passed 0.8, 0.6 and 0.3 m; b's evaluations predate the measure.
+        assert!(md.contains("| Closest pass of the successes, median: a / b [m] | 0.60 / – |"), "{md}");
     }
 }

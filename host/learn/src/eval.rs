@@ -373,7 +373,7 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
 
 /// The median closest pass of the successful `runs` that have one: the mean of the middle two for
 /// an even count; `None` if none has one.
-fn successes_median_pass<'a>(runs: impl Iterator<Item = &'a RunResult>) -> Option<f64> {
+pub fn successes_median_pass<'a>(runs: impl Iterator<Item = &'a RunResult>) -> Option<f64> {
     let mut v: Vec<f64> = runs.filter(|r| r.success).filter_map(|r| r.closest_pass_m).collect();
     v.sort_by(f64::total_cmp);
     let n = v.len();
