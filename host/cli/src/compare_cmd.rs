@@ -129,9 +129,8 @@ fn table(name_a: &str, a: &[(String, EvalReport)], name_b: &str, b: &[(String, E
     let passes: Vec<_> = ds.iter().map(|&d| (pass(a, d), pass(b, d))).collect();
     if passes.iter().any(|p| p.0.is_some() || p.1.is_some()) {
         let _ = write!(t, "| Closest pass of the successes, median: {name_a} / {name_b} [m] |");
-        let m = |x: Option<f64>| x.map_or("–".to_owned(), |v| format!("{v:.2}"));
         for &(pa, pb) in &passes {
-            let _ = write!(t, " {} / {} |", m(pa), m(pb));
+            let _ = write!(t, " {} / {} |", eval::metres(pa), eval::metres(pb));
         }
         t.push('\n');
     }

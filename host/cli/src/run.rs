@@ -380,7 +380,7 @@ fn summary_table<'a>(r: &mut String, reports: impl Iterator<Item = &'a EvalRepor
                 None => row.push_str("| – | – "),
             }
         }
-        let pass = report.median_closest_pass_m().map_or("–".to_owned(), |d| format!("{d:.2}"));
+        let pass = eval::metres(report.median_closest_pass_m());
         let _ = writeln!(r, "{row}| {} | {pass} |", eval::percent(report.flight_out_of_view()));
     }
 }

@@ -513,6 +513,11 @@ pub fn percent(fraction: Option<f64>) -> String {
     fraction.map_or("–".to_owned(), |f| format!("{:.0} %", 100.0 * f))
 }
 
+/// A distance to centimetres, in m without the unit (`–` for `None`): a table cell.
+pub fn metres(distance_m: Option<f64>) -> String {
+    distance_m.map_or("–".to_owned(), |d| format!("{d:.2}"))
+}
+
 fn is_crash_label(end: &str) -> bool {
     matches!(end, "tree" | "ground" | "ceiling" | "wall")
 }
@@ -548,7 +553,7 @@ impl EvalReport {
             let causes: Vec<String> = s.crash_causes.iter().map(|(k, v)| format!("{k} {v}")).collect();
             let causes = if causes.is_empty() { "–".to_owned() } else { causes.join(", ") };
             let view = percent(s.flight_out_of_view);
-            let pass = s.median_closest_pass_m.map_or("–".to_owned(), |d| format!("{d:.2}"));
+            let pass = metres(s.median_closest_pass_m);
             let _ = writeln!(
                 m,
                 "| {} | {} | {} | {:.2} | {dist} | {causes} | {view} | {pass} |",
@@ -572,7 +577,7 @@ impl EvalReport {
              |---|---|---|---|---|---|---|---|"
         );
         for r in &self.runs {
-            let pass = r.closest_pass_m.map_or("–".to_owned(), |d| format!("{d:.2}"));
+            let pass = metres(r.closest_pass_m);
             let _ = writeln!(
                 m,
                 "| {} | {} | {} | {} | {:.1} | {:.2} | {} | {pass} |",
