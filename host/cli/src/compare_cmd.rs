@@ -2,13 +2,16 @@
 //! `evpilot eval` outputs (e.g. one per training seed), as a markdown table: every input's success
 //! rate per density, the pooled rates with their Wilson intervals, the difference with Newcombe's
 //! interval, where both flew the same forests, the forests only one of them flew through with the
-//! exact McNemar test on them, and each policy's median closest pass over its successful flights.
+//! exact McNemar test on them, each policy's median closest pass over its successful flights, and
+//! on the forests both flew through the median difference of their closest passes with the exact
+//! Wilcoxon signed-rank test.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use evpilot_learn::eval::{self, EvalReport, PairedOutcomes};
+use evpilot_learn::eval::{self, EvalReport, PairedOutcomes, RunResult};
+use evpilot_learn::signed_rank;
 
 /// Arguments of `evpilot compare`.
 #[derive(Debug, clap::Args)]
@@ -56,16 +59,37 @@ fn pooled(reports: &[(String, EvalReport)], density: f64) -> (usize, usize) {
     reports.iter().filter_map(|(_, r)| r.at(density)).fold((0, 0), |(s, n), d| (s + d.successes(), n + d.runs))
 }
 
-/// The forests of `density` only one of `a` and `b` flew through, summed over the pairs (the i-th
-/// of each); `None` unless every pair flew the same forests.
-fn paired(a: &[(String, EvalReport)], b: &[(String, EvalReport)], density: f64) -> Option<PairedOutcomes> {
+/// `of` applied to the runs at `density` of each pair of `a` and `b` (the i-th of each); `None`
+/// unless the two have as many inputs and `of` pairs each.
+fn per_pair<T>(
+    a: &[(String, EvalReport)],
+    b: &[(String, EvalReport)],
+    density: f64,
+    of: impl Fn(&[RunResult], &[RunResult]) -> Option<T>,
+) -> Option<Vec<T>> {
     if a.len() != b.len() {
         return None;
     }
     let at = |r: &EvalReport| r.runs.iter().filter(|x| x.density_per_m2 == density).cloned().collect::<Vec<_>>();
-    a.iter().zip(b).try_fold(PairedOutcomes::default(), |sum, ((_, ra), (_, rb))| {
-        Some(sum.plus(PairedOutcomes::of(&at(ra), &at(rb))?))
-    })
+    a.iter().zip(b).map(|((_, ra), (_, rb))| of(&at(ra), &at(rb))).collect()
+}
+
+/// The forests of `density` only one of `a` and `b` flew through, summed over the pairs; `None`
+/// unless every pair flew the same forests.
+fn paired(a: &[(String, EvalReport)], b: &[(String, EvalReport)], density: f64) -> Option<PairedOutcomes> {
+    Some(per_pair(a, b, density, PairedOutcomes::of)?.into_iter().fold(PairedOutcomes::default(), PairedOutcomes::plus))
+}
+
+/// The closest passes `a − b` at `density` on the forests both flew through, over all pairs, m;
+/// `None` unless every pair flew the same forests.
+fn pass_differences_m(a: &[(String, EvalReport)], b: &[(String, EvalReport)], density: f64) -> Option<Vec<f64>> {
+    Some(per_pair(a, b, density, eval::paired_pass_differences_m)?.concat())
+}
+
+/// The median of `v` (the mean of the middle two for an even count); `v` is not empty.
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    0.5 * (v[(v.len() - 1) / 2] + v[v.len() / 2])
 }
 
 /// The comparison as markdown.
@@ -134,6 +158,25 @@ fn table(name_a: &str, a: &[(String, EvalReport)], name_b: &str, b: &[(String, E
         }
         t.push('\n');
     }
+    let diffs: Vec<_> = ds.iter().map(|&d| pass_differences_m(a, b, d).filter(|v| !v.is_empty())).collect();
+    if diffs.iter().any(Option::is_some) {
+        let _ = write!(
+            t,
+            "| Closest pass where both flew through: median {name_a} − {name_b} [m] (forests, exact Wilcoxon signed-rank p) |"
+        );
+        for v in diffs {
+            let _ = match v {
+                Some(v) => {
+                    let p =
+                        signed_rank::wilcoxon_signed_rank(&v).map_or("all equal".to_owned(), |w| p_text(w.p_two_sided));
+                    let n = v.len();
+                    write!(t, " {:+.2} ({n}, {p}) |", median(v))
+                }
+                None => write!(t, " – |"),
+            };
+        }
+        t.push('\n');
+    }
     t
 }
 
@@ -145,7 +188,7 @@ fn p_text(p: f64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use evpilot_learn::eval::{DensitySummary, RunResult};
+    use evpilot_learn::eval::DensitySummary;
 
     /// A report with the given outcomes per density, on forest seeds 1, 2, … at each.
     fn report(densities: &[(f64, &[bool])]) -> (String, EvalReport) {
@@ -216,5 +259,18 @@ mod tests {
         let md = table("a", &a, "b", &b);
         // a's successes passed 0.8, 0.6 and 0.3 m; b's evaluations predate the measure.
         assert!(md.contains("| Closest pass of the successes, median: a / b [m] | 0.60 / – |"), "{md}");
+        assert!(!md.contains("where both flew through"), "no pair with two passes: {md}");
+        // Both through on forests 1 and 2 of the first pair and 1 of the second: a − b = +0.3,
+        // +0.1 and −0.2 m, median +0.1; W⁺ = 3 + 1 of ranks 1 to 3: 2 · P(W⁺ ≥ 4) = 2 · 3/8.
+        let b = [
+            with_passes(report(&[(0.04, &[t, t, t])]), &[0.5, 0.5, 0.9]),
+            with_passes(report(&[(0.04, &[t, t, t])]), &[0.5, 0.3, 0.3]),
+        ];
+        let md = table("a", &a, "b", &b);
+        assert!(
+            md.contains("median a − b [m] (forests, exact Wilcoxon signed-rank p) | +0.10 (3, p = 0.750) |"),
+            "{md}"
+        );
+        assert_eq!(pass_differences_m(&a, &b[..1], 0.04), None, "two against one");
     }
 }

@@ -421,6 +421,34 @@ pub fn difference_interval_95(a: (usize, usize), b: (usize, usize)) -> (f64, f64
     (d - (pa - la).hypot(ub - pb), d + (ua - pa).hypot(pb - lb))
 }
 
+/// The runs of `a` and `b` paired by forest (seed and density), in ascending order of the forest;
+/// `None` unless both flew exactly the same set of forests, each once.
+pub fn same_forests<'r>(a: &'r [RunResult], b: &'r [RunResult]) -> Option<Vec<(&'r RunResult, &'r RunResult)>> {
+    let by_case = |runs: &'r [RunResult]| -> BTreeMap<_, &'r RunResult> {
+        runs.iter().map(|r| ((r.seed, r.density_per_m2.to_bits()), r)).collect()
+    };
+    let (cases_a, cases_b) = (by_case(a), by_case(b));
+    // A forest flown twice on either side, or one the other did not fly: no pairing.
+    if cases_a.len() != a.len() || cases_b.len() != b.len() || cases_a.keys().ne(cases_b.keys()) {
+        return None;
+    }
+    Some(cases_a.into_values().zip(cases_b.into_values()).collect())
+}
+
+/// The differences `a − b` of the closest passes ([`RunResult::closest_pass_m`]), m, on the forests
+/// both flew through where both have one, in [`same_forests`]' order; `None` unless they flew the
+/// same forests. Positive: `a` kept the wider berth.
+pub fn paired_pass_differences_m(a: &[RunResult], b: &[RunResult]) -> Option<Vec<f64>> {
+    let pairs = same_forests(a, b)?;
+    Some(
+        pairs
+            .into_iter()
+            .filter(|(x, y)| x.success && y.success)
+            .filter_map(|(x, y)| Some(x.closest_pass_m? - y.closest_pass_m?))
+            .collect(),
+    )
+}
+
 /// Two policies' outcomes on the same forests, counted per forest (the discordant pairs are what a
 /// paired comparison rests on).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -437,19 +465,11 @@ pub struct PairedOutcomes {
 
 impl PairedOutcomes {
     /// The outcomes of `a` and `b` on the forests (seed and density) both flew; `None` unless they
-    /// flew exactly the same set of forests.
+    /// flew exactly the same set of forests ([`same_forests`]).
     pub fn of(a: &[RunResult], b: &[RunResult]) -> Option<Self> {
-        let by_case = |runs: &[RunResult]| -> BTreeMap<_, bool> {
-            runs.iter().map(|r| ((r.seed, r.density_per_m2.to_bits()), r.success)).collect()
-        };
-        let (cases_a, cases_b) = (by_case(a), by_case(b));
-        // A forest flown twice on either side, or one the other did not fly: no pairing.
-        if cases_a.len() != a.len() || cases_b.len() != b.len() || cases_a.keys().ne(cases_b.keys()) {
-            return None;
-        }
         let mut p = Self::default();
-        for (x, y) in cases_a.values().zip(cases_b.values()) {
-            match (*x, *y) {
+        for (x, y) in same_forests(a, b)? {
+            match (x.success, y.success) {
                 (true, true) => p.both += 1,
                 (true, false) => p.only_a += 1,
                 (false, true) => p.only_b += 1,
@@ -792,6 +812,24 @@ mod tests {
             EvalReport { policy: "p".into(), command_speed_mps: 10.0, per_density: summarise(&all), runs: all };
         assert_eq!(report.median_closest_pass_m(), Some(0.85), "over both densities");
         assert_eq!(report.per_density[1].median_closest_pass_m, Some(0.7));
+    }
+
+    #[test]
+    fn pass_differences_pair_the_forests_both_flew_through() {
+        let run = |seed, success, pass: Option<f64>| RunResult {
+            seed,
+            density_per_m2: 0.04,
+            success,
+            closest_pass_m: pass,
+            ..Default::default()
+        };
+        let a = [run(1, true, Some(0.9)), run(2, true, Some(0.5)), run(3, false, Some(0.2)), run(4, true, None)];
+        // The same forests in another order: 1 and 2 both through, 3 only b, 4 without a pass on a.
+        let b = [run(4, true, Some(0.6)), run(3, true, Some(0.7)), run(2, true, Some(0.75)), run(1, true, Some(0.4))];
+        let d = paired_pass_differences_m(&a, &b).unwrap();
+        assert_eq!(d.len(), 2);
+        assert!((d[0] - 0.5).abs() < 1e-12 && (d[1] + 0.25).abs() < 1e-12, "{d:?}");
+        assert_eq!(paired_pass_differences_m(&a, &b[1..]), None, "not the same forests");
     }
 
     #[test]

@@ -28,6 +28,7 @@ pub mod real;
 pub mod round_state;
 pub mod sequences;
 pub mod sgdr;
+pub mod signed_rank;
 pub mod student;
 pub mod student_model;
 pub mod task;
