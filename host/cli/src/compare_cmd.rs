@@ -10,8 +10,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use evpilot_learn::eval::{self, EvalReport, PairedOutcomes, RunResult};
-use evpilot_learn::signed_rank;
+use evpilot_learn::eval::{self, EvalReport, PairedOutcomes, PassComparison, RunResult};
 
 /// Arguments of `evpilot compare`.
 #[derive(Debug, clap::Args)]
@@ -70,8 +69,7 @@ fn per_pair<T>(
     if a.len() != b.len() {
         return None;
     }
-    let at = |r: &EvalReport| r.runs.iter().filter(|x| x.density_per_m2 == density).cloned().collect::<Vec<_>>();
-    a.iter().zip(b).map(|((_, ra), (_, rb))| of(&at(ra), &at(rb))).collect()
+    a.iter().zip(b).map(|((_, ra), (_, rb))| of(&ra.runs_at(density), &rb.runs_at(density))).collect()
 }
 
 /// The forests of `density` only one of `a` and `b` flew through, summed over the pairs; `None`
@@ -84,12 +82,6 @@ fn paired(a: &[(String, EvalReport)], b: &[(String, EvalReport)], density: f64) 
 /// `None` unless every pair flew the same forests.
 fn pass_differences_m(a: &[(String, EvalReport)], b: &[(String, EvalReport)], density: f64) -> Option<Vec<f64>> {
     Some(per_pair(a, b, density, eval::paired_pass_differences_m)?.concat())
-}
-
-/// The median of `v` (the mean of the middle two for an even count); `v` is not empty.
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    0.5 * (v[(v.len() - 1) / 2] + v[v.len() / 2])
 }
 
 /// The comparison as markdown.
@@ -139,7 +131,7 @@ fn table(name_a: &str, a: &[(String, EvalReport)], name_b: &str, b: &[(String, E
         let _ = write!(t, "| Same forests: only {name_a} / only {name_b} through (exact McNemar p) |");
         for p in &pairs {
             let _ = match p {
-                Some(p) => write!(t, " {} / {} ({}) |", p.only_a, p.only_b, p_text(p.mcnemar_exact_p())),
+                Some(p) => write!(t, " {} / {} ({}) |", p.only_a, p.only_b, eval::p_text(p.mcnemar_exact_p())),
                 None => write!(t, " not the same forests |"),
             };
         }
@@ -158,31 +150,18 @@ fn table(name_a: &str, a: &[(String, EvalReport)], name_b: &str, b: &[(String, E
         }
         t.push('\n');
     }
-    let diffs: Vec<_> = ds.iter().map(|&d| pass_differences_m(a, b, d).filter(|v| !v.is_empty())).collect();
+    let diffs: Vec<_> = ds.iter().map(|&d| pass_differences_m(a, b, d).and_then(|v| PassComparison::of(&v))).collect();
     if diffs.iter().any(Option::is_some) {
         let _ = write!(
             t,
-            "| Closest pass where both flew through: median {name_a} − {name_b} [m] (forests, exact Wilcoxon signed-rank p) |"
+            "| Closest pass where both flew through: median {name_a} − {name_b} (forests, exact Wilcoxon signed-rank p) |"
         );
-        for v in diffs {
-            let _ = match v {
-                Some(v) => {
-                    let p =
-                        signed_rank::wilcoxon_signed_rank(&v).map_or("all equal".to_owned(), |w| p_text(w.p_two_sided));
-                    let n = v.len();
-                    write!(t, " {:+.2} ({n}, {p}) |", median(v))
-                }
-                None => write!(t, " – |"),
-            };
+        for c in diffs {
+            let _ = write!(t, " {} |", c.map_or("–".to_owned(), |c| c.text()));
         }
         t.push('\n');
     }
     t
-}
-
-/// A p-value to three decimals, `p < 0.001` below them.
-fn p_text(p: f64) -> String {
-    if p < 0.001 { "p < 0.001".to_owned() } else { format!("p = {p:.3}") }
 }
 
 #[cfg(test)]
@@ -231,8 +210,8 @@ mod tests {
         assert!(md.contains("**approx − bc**"), "{md}");
         // 3 discordant forests all one way: p = 2 / 2³.
         assert!(md.contains("3 / 0 (p = 0.250)"), "{md}");
-        assert_eq!(p_text(2.0 / 1024.0), "p = 0.002");
-        assert_eq!(p_text(1e-4), "p < 0.001");
+        assert_eq!(eval::p_text(2.0 / 1024.0), "p = 0.002");
+        assert_eq!(eval::p_text(1e-4), "p < 0.001");
         // A density flown by one side only, and unpaired inputs.
         let c = [report(&[(0.04, &[t, f, f, f]), (0.05, &[t])])];
         assert_eq!(paired(&a, &c, 0.04), None, "two against one");
@@ -268,7 +247,7 @@ mod tests {
         ];
         let md = table("a", &a, "b", &b);
         assert!(
-            md.contains("median a − b [m] (forests, exact Wilcoxon signed-rank p) | +0.10 (3, p = 0.750) |"),
+            md.contains("median a − b (forests, exact Wilcoxon signed-rank p) | +0.10 m (3 forests, p = 0.750) |"),
             "{md}"
         );
         assert_eq!(pass_differences_m(&a, &b[..1], 0.04), None, "two against one");

@@ -26,7 +26,7 @@ use anyhow::{Context, Result};
 use evpilot_hil::closed_loop::fly_msp;
 use evpilot_hil::link::LinkFaults;
 use evpilot_learn::LearnError;
-use evpilot_learn::eval::{self, EvalCase, EvalReport};
+use evpilot_learn::eval::{self, EvalCase, EvalReport, PairedOutcomes, PassComparison};
 use evpilot_learn::offline::OfflineFiles;
 use evpilot_learn::online::OnlineFiles;
 use evpilot_sim::controller::HoverAndGo;
@@ -385,15 +385,21 @@ fn summary_table<'a>(r: &mut String, reports: impl Iterator<Item = &'a EvalRepor
     }
 }
 
-/// The paper's comparisons of Approx IL (Table 1: against BC, BC+DAgger and the teacher) as success
-/// differences with Newcombe's 95 % interval, per test density; nothing without the approx-IL row.
+/// The paper's comparisons of Approx IL (Table 1: against BC, BC+DAgger and the teacher), per test
+/// density: the success difference with Newcombe's 95 % interval and, since all fly the same forests,
+/// the forests only one of the two flew through with the exact McNemar test; and the closest passes
+/// compared on the forests both flew through. Nothing without the approx-IL row.
 fn comparisons<'a>(r: &mut String, find: &dyn Fn(&str) -> Option<&'a EvalReport>) {
     let Some(approx) = find("online") else { return };
     let _ = writeln!(
         r,
         "\nApprox IL's success minus the others' (in brackets Newcombe's 95 % interval for a difference of \
-         two rates, conservative here since both fly the same forests):\n\n\
-         | Approx IL minus | δ=0.04 | δ=0.05 |\n|---|---|---|"
+         two rates, conservative for two policies on the same forests; then the forests only Approx IL / only \
+         the other flew through, with the exact McNemar test on them), and its closest pass to a tree minus \
+         theirs on the forests both flew through (the median difference, the forests and the exact Wilcoxon \
+         signed-rank test; negative: Approx IL passed nearer the trees):\n\n\
+         | Approx IL minus | Success δ=0.04 | Success δ=0.05 | Closest pass δ=0.04 | Closest pass δ=0.05 |\n\
+         |---|---|---|---|---|"
     );
     for (stage, name) in [("offline", "BC"), ("bc-dagger", "BC+DAgger"), ("teacher", "PPO state teacher")] {
         let Some(other) = find(stage) else { continue };
@@ -402,10 +408,19 @@ fn comparisons<'a>(r: &mut String, find: &dyn Fn(&str) -> Option<&'a EvalReport>
             match (approx.at(d), other.at(d)) {
                 (Some(a), Some(o)) => {
                     let (lo, hi) = eval::difference_interval_95((a.successes(), a.runs), (o.successes(), o.runs));
-                    let _ = write!(row, "| {:+.2} ({lo:+.2} to {hi:+.2}) ", a.success_rate - o.success_rate);
+                    let _ = write!(row, "| {:+.2} ({lo:+.2} to {hi:+.2})", a.success_rate - o.success_rate);
+                    if let Some(p) = PairedOutcomes::of(&approx.runs_at(d), &other.runs_at(d)) {
+                        let _ = write!(row, "; {} / {}, {}", p.only_a, p.only_b, eval::p_text(p.mcnemar_exact_p()));
+                    }
+                    row.push(' ');
                 }
                 _ => row.push_str("| – "),
             }
+        }
+        for d in TEST_DENSITIES_PER_M2 {
+            let pass = eval::paired_pass_differences_m(&approx.runs_at(d), &other.runs_at(d))
+                .and_then(|v| PassComparison::of(&v));
+            let _ = write!(row, "| {} ", pass.map_or("–".to_owned(), |c| c.text()));
         }
         let _ = writeln!(r, "{row}|");
     }

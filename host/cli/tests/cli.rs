@@ -284,6 +284,10 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     }
     assert!(report.contains("| heldout/online-approx (evaluation on 2 held-out forests) |"), "no rendering: {report}");
     assert_eq!(report.matches("| Approx IL minus |").count(), 2, "comparisons on the test and held-out forests");
+    assert!(report.contains("| Success δ=0.04 | Success δ=0.05 | Closest pass δ=0.04 | Closest pass δ=0.05 |"));
+    let bc_row = heldout.lines().find(|l| l.starts_with("| BC | ")).unwrap();
+    assert_eq!(bc_row.matches(" | ").count(), 4, "BC against approx IL in every column: {bc_row}");
+    assert!(bc_row.contains(", p = "), "paired on the same forests: {bc_row}");
     assert_eq!(heldout.matches("| BC+DAgger | ").count(), 1, "{heldout}");
     assert!(d.join("runs/tiny/heldout/online/eval.json").exists() && d.join("runs/tiny/heldout/online/.done").exists());
     assert!(report.contains("## Fixed-point export"), "{report}");

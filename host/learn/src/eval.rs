@@ -18,6 +18,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::LearnError;
+use crate::signed_rank;
 
 /// One evaluation episode: a forest (density, seed) flown from the test-set start with the test-set
 /// command.
@@ -449,6 +450,43 @@ pub fn paired_pass_differences_m(a: &[RunResult], b: &[RunResult]) -> Option<Vec
     )
 }
 
+/// Two policies' closest passes compared on the forests both flew through
+/// ([`paired_pass_differences_m`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PassComparison {
+    /// Median of the differences `a − b`, m (the mean of the middle two for an even count).
+    pub median_difference_m: f64,
+    /// Number of forests compared.
+    pub forests: usize,
+    /// The exact Wilcoxon signed-rank test's two-sided p-value (`None` if every difference is 0).
+    pub p_two_sided: Option<f64>,
+}
+
+impl PassComparison {
+    /// The comparison of the differences `a − b` in `differences_m`; `None` if there are none.
+    pub fn of(differences_m: &[f64]) -> Option<Self> {
+        let mut v = differences_m.to_vec();
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        (n > 0).then(|| Self {
+            median_difference_m: 0.5 * (v[(n - 1) / 2] + v[n / 2]),
+            forests: n,
+            p_two_sided: signed_rank::wilcoxon_signed_rank(&v).map(|t| t.p_two_sided),
+        })
+    }
+
+    /// A table cell, e.g. `+0.10 m (63 forests, p = 0.013)`.
+    pub fn text(&self) -> String {
+        let p = self.p_two_sided.map_or("all equal".to_owned(), p_text);
+        format!("{:+.2} m ({} forests, {p})", self.median_difference_m, self.forests)
+    }
+}
+
+/// A p-value to three decimals, `p < 0.001` below them.
+pub fn p_text(p: f64) -> String {
+    if p < 0.001 { "p < 0.001".to_owned() } else { format!("p = {p:.3}") }
+}
+
 /// Two policies' outcomes on the same forests, counted per forest (the discordant pairs are what a
 /// paired comparison rests on).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -556,6 +594,11 @@ impl EvalReport {
     /// Success rate and mean velocity at `density` (the paper's table cells), if it was evaluated.
     pub fn at(&self, density: f64) -> Option<&DensitySummary> {
         self.per_density.iter().find(|s| s.density_per_m2 == density)
+    }
+
+    /// The runs flown at `density`.
+    pub fn runs_at(&self, density: f64) -> Vec<RunResult> {
+        self.runs.iter().filter(|r| r.density_per_m2 == density).cloned().collect()
     }
 
     /// The report as markdown: the summary table, then one row per run.
