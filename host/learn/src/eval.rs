@@ -375,7 +375,11 @@ fn summarise(runs: &[RunResult]) -> Vec<DensitySummary> {
 /// The median closest pass of the successful `runs` that have one: the mean of the middle two for
 /// an even count; `None` if none has one.
 pub fn successes_median_pass<'a>(runs: impl Iterator<Item = &'a RunResult>) -> Option<f64> {
-    let mut v: Vec<f64> = runs.filter(|r| r.success).filter_map(|r| r.closest_pass_m).collect();
+    median(runs.filter(|r| r.success).filter_map(|r| r.closest_pass_m).collect())
+}
+
+/// The median of `v`: the mean of the middle two for an even count; `None` if `v` is empty.
+fn median(mut v: Vec<f64>) -> Option<f64> {
     v.sort_by(f64::total_cmp);
     let n = v.len();
     (n > 0).then(|| 0.5 * (v[(n - 1) / 2] + v[n / 2]))
@@ -465,13 +469,10 @@ pub struct PassComparison {
 impl PassComparison {
     /// The comparison of the differences `a − b` in `differences_m`; `None` if there are none.
     pub fn of(differences_m: &[f64]) -> Option<Self> {
-        let mut v = differences_m.to_vec();
-        v.sort_by(f64::total_cmp);
-        let n = v.len();
-        (n > 0).then(|| Self {
-            median_difference_m: 0.5 * (v[(n - 1) / 2] + v[n / 2]),
-            forests: n,
-            p_two_sided: signed_rank::wilcoxon_signed_rank(&v).map(|t| t.p_two_sided),
+        Some(Self {
+            median_difference_m: median(differences_m.to_vec())?,
+            forests: differences_m.len(),
+            p_two_sided: signed_rank::wilcoxon_signed_rank(differences_m).map(|t| t.p_two_sided),
         })
     }
 
