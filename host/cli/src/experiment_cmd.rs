@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use evpilot_learn::dataset::Dataset;
-use evpilot_learn::eval::EvalReport;
+use evpilot_learn::eval::{self, EvalReport};
 use evpilot_learn::offline::{self, HoldoutMetrics, OfflineFiles};
 use evpilot_learn::online::{OnlineFiles, Trainable};
 use evpilot_learn::sequences::EventSequences;
@@ -88,6 +88,26 @@ fn cells(r: &EvalReport, d: f64) -> String {
 /// config flies none).
 fn heldout_cell(r: Option<&EvalReport>, d: f64) -> String {
     r.and_then(|r| r.at(d)).map_or("| – ".into(), |s| format!("| {} ", s.success_text()))
+}
+
+/// The held-out columns of Tables 1–3: success at both test densities, then the median closest pass
+/// of the successes at both (m).
+fn heldout_cells(r: Option<&EvalReport>) -> String {
+    let pass = |d| format!("| {} ", eval::metres(r.and_then(|r| r.at(d)).and_then(|s| s.median_closest_pass_m)));
+    let [d1, d2] = TEST_DENSITIES_PER_M2;
+    format!("{}{}{}{}", heldout_cell(r, d1), heldout_cell(r, d2), pass(d1), pass(d2))
+}
+
+/// The header cells and separators of [`heldout_cells`].
+fn heldout_header() -> (String, &'static str) {
+    let [d1, d2] = TEST_DENSITIES_PER_M2;
+    (
+        format!(
+            "| Held-out success δ={d1} | Held-out success δ={d2} | Held-out closest pass δ={d1} [m] \
+             | Held-out closest pass δ={d2} [m] |"
+        ),
+        "---|---|---|---|",
+    )
 }
 
 /// The held-out evaluation of the student that the stage in `dir` trained (`file` inside it): its
@@ -206,10 +226,11 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         evpilot_learn::eval::HELDOUT_SEED_BASE
     );
     let [d1, d2] = TEST_DENSITIES_PER_M2;
+    let (held_head, held_sep) = heldout_header();
     let _ = writeln!(
         r,
         "## Table 1: simulation results\n\n| Method | Training input | Success δ={d1} | Mean vel. [m/s] | Success δ={d2} | Mean vel. [m/s] \
-         | Held-out success δ={d1} | Held-out success δ={d2} |\n|---|---|---|---|---|---|---|---|"
+         {held_head}\n|---|---|---|---|---|---|{held_sep}"
     );
     let dagger =
         |f: DaggerStart| baselines.iter().find(|(b, ..)| *b == f).map(|(_, s, stage)| (&s.eval, stage.as_str()));
@@ -223,14 +244,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     for (name, input, row) in rows {
         if let Some((rep, stage)) = row {
             let h = heldout::find(&held, stage);
-            let _ = writeln!(
-                r,
-                "| {name} | {input} {}{}{}{}|",
-                cells(rep, d1),
-                cells(rep, d2),
-                heldout_cell(h, d1),
-                heldout_cell(h, d2)
-            );
+            let _ = writeln!(r, "| {name} | {input} {}{}{}|", cells(rep, d1), cells(rep, d2), heldout_cells(h));
         }
     }
     if let Some(l) = levels.iter().find(|l| l.state == StateInputs::None) {
@@ -247,7 +261,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let _ = writeln!(
         r,
         "\n## Table 2: trainable decoder parameters (approx IL)\n\n| Trained | Mean distance [m] | Mean vel. [m/s] | Success δ={d1} | Success δ={d2} \
-         | Held-out success δ={d1} | Held-out success δ={d2} |\n|---|---|---|---|---|---|---|"
+         {held_head}\n|---|---|---|---|---|{held_sep}"
     );
     for (part, rep, stage) in &trainable {
         let vel = rep.runs.iter().map(|x| x.mean_speed_mps).sum::<f64>() / rep.runs.len().max(1) as f64;
@@ -255,40 +269,30 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         let h = heldout::find(&held, stage);
         let _ = writeln!(
             r,
-            "| {part:?} | {:.1} | {vel:.2} | {:.2} | {:.2} {}{}|",
+            "| {part:?} | {:.1} | {vel:.2} | {:.2} | {:.2} {}|",
             mean_distance_m(rep),
             success(d1),
             success(d2),
-            heldout_cell(h, d1),
-            heldout_cell(h, d2)
+            heldout_cells(h)
         );
     }
     let _ = writeln!(
         r,
         "\n## Table 3: state information (approx IL)\n\n| State inputs | Success δ={d1} | Mean vel. [m/s] | Success δ={d2} | Mean vel. [m/s] \
-         | Held-out success δ={d1} | Held-out success δ={d2} |\n|---|---|---|---|---|---|---|"
+         {held_head}\n|---|---|---|---|---|{held_sep}"
     );
     for l in &levels {
         let (rep, h) = (&l.on.training.eval, l.on_held.as_ref());
-        let _ = writeln!(
-            r,
-            "| {} {}{}{}{}|",
-            l.label,
-            cells(rep, d1),
-            cells(rep, d2),
-            heldout_cell(h, d1),
-            heldout_cell(h, d2)
-        );
+        let _ = writeln!(r, "| {} {}{}{}|", l.label, cells(rep, d1), cells(rep, d2), heldout_cells(h));
     }
     let h = held_of(&online_dir);
     let _ = writeln!(
         r,
-        "| with state ({:?}) {}{}{}{}|",
+        "| with state ({:?}) {}{}{}|",
         cfg.student.state,
         cells(&approx.training.eval, d1),
         cells(&approx.training.eval, d2),
-        heldout_cell(h, d1),
-        heldout_cell(h, d2)
+        heldout_cells(h)
     );
     let _ = writeln!(
         r,

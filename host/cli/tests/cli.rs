@@ -249,6 +249,20 @@ fn tiny_config(dir: &Path, updates: usize) -> std::path::PathBuf {
     path
 }
 
+/// Panics unless every Markdown table in `md` has as many cells in each row as in its header
+/// (escaped `\|` inside a cell does not count).
+fn assert_tables_have_full_rows(md: &str) {
+    let mut header_cells = None;
+    for line in md.lines() {
+        if !line.starts_with('|') {
+            header_cells = None;
+            continue;
+        }
+        let cells = line.replace("\\|", "").matches('|').count();
+        assert_eq!(cells, *header_cells.get_or_insert(cells), "row with other cells than its header: {line}");
+    }
+}
+
 #[test]
 fn the_main_job_writes_a_report_and_skips_finished_stages() {
     let d = tmp("run");
@@ -257,6 +271,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     let first = run();
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
     let report = std::fs::read_to_string(d.join("runs/tiny/report.md")).unwrap();
+    assert_tables_have_full_rows(&report);
     assert!(report.contains("| PPO state teacher |"), "{report}");
     assert!(report.contains("| scripted hover-and-go (reference"), "{report}");
     assert!(report.contains("| Closest pass, successes (median) [m] |"), "{report}");
@@ -342,6 +357,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     let o = exp();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let paper = std::fs::read_to_string(d.join("runs/tiny/experiment/report.md")).unwrap();
+    assert_tables_have_full_rows(&paper);
     for row in [
         "| BC | Off. event |",
         "| DAgger | On. event |",
@@ -373,6 +389,7 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     );
     assert!(d.join("runs/tiny-state-none/offline/student.safetensors").exists());
     assert_eq!(paper.matches("| Held-out success δ=0.04 |").count(), 5, "Tables 1-4 and without state: {paper}");
+    assert_eq!(paper.matches("| Held-out closest pass δ=0.05 [m] |").count(), 3, "Tables 1-3: {paper}");
     for stage in ["teacher", "offline", "offline-no-real", "online", "online-no-align", "online-biases", "dagger"] {
         assert!(d.join("runs/tiny/heldout").join(stage).join("eval.json").exists(), "heldout/{stage}");
     }
