@@ -337,7 +337,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     for (name, [pre, pol]) in &bars {
         let _ = writeln!(r, "| {name} | {pre:.1} | {pol:.1} |");
     }
-    evpilot_learn::curve::stacked_bars(
+    evpilot_learn::bar_chart::stacked_bars(
         &out.join("training-time.svg"),
         &format!("Training time, run {}", cfg.name),
         "wall time [s]",

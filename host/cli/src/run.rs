@@ -100,6 +100,7 @@ pub fn main_job(config_path: &Path, runs_dir: &Path, force: bool) -> Result<Vec<
     let dirs =
         PolicyDirs { teacher: &teacher_path, offline: &offline_dir, online: &online_dir, baselines: &baseline_dirs };
     let heldout = heldout_stage(&cfg, &run_dir, &heldout_methods(&methods, &dirs), force)?;
+    plot_heldout_success(&cfg, &run_dir, &heldout)?;
     let export = crate::export_cmd::export_stage(&cfg, &run_dir, force)?;
     let sil = crate::sil_cmd::sil_stage(&cfg, &run_dir, force)?;
     methods.push(Method { stage: "sil-blob", plots: "sil/fixed", report: sil.fixed.clone(), wall_s: sil.fixed_wall_s });
@@ -426,7 +427,38 @@ fn comparisons<'a>(r: &mut String, find: &dyn Fn(&str) -> Option<&'a EvalReport>
     }
 }
 
-/// The held-out forests' section: their summary table and comparisons (nothing without them).
+/// The held-out success of every method per test density with its 95 % Wilson interval, drawn into
+/// `heldout/success.svg` (and `.png`) of `run_dir`; nothing without held-out forests.
+fn plot_heldout_success(cfg: &PipelineConfig, run_dir: &Path, heldout: &[HeldoutResult]) -> Result<()> {
+    if heldout.is_empty() {
+        return Ok(());
+    }
+    let rows: Vec<(String, [Option<[f64; 3]>; 2])> = heldout
+        .iter()
+        .map(|h| {
+            // The report's label up to its explanation in brackets.
+            let label = h.report.policy.split(" (").next().unwrap_or_default().to_owned();
+            let rate = |d| {
+                h.report.at(d).map(|s| {
+                    let (lo, hi) = s.success_interval_95();
+                    [s.success_rate, lo, hi]
+                })
+            };
+            (label, TEST_DENSITIES_PER_M2.map(rate))
+        })
+        .collect();
+    let [d1, d2] = TEST_DENSITIES_PER_M2;
+    evpilot_learn::bar_chart::interval_bars(
+        &run_dir.join("heldout").join("success.svg"),
+        &format!("Held-out success, run {} ({} forests per δ)", cfg.name, cfg.eval.heldout_forests_per_density),
+        "success rate (bars) with its 95 % Wilson interval (whiskers)",
+        [&format!("δ = {d1}"), &format!("δ = {d2}")],
+        &rows,
+    )?;
+    Ok(())
+}
+
+/// The held-out forests' section: their plot, summary table and comparisons (nothing without them).
 fn heldout_section(r: &mut String, heldout: &[HeldoutResult]) {
     let Some(first) = heldout.first() else { return };
     let per_density = first.report.per_density.first().map_or(0, |s| s.runs);
@@ -437,7 +469,8 @@ fn heldout_section(r: &mut String, heldout: &[HeldoutResult]) {
          disjoint from the test forests and from the forests the teacher's checkpoints were chosen on; \
          `heldout/<stage>/eval.md` lists every run). The approx-IL student flies twice: with events, and through \
          F̂_S in the state-only simulator as the online stage trained it; the difference is what its online \
-         training did not carry over to the event encoder's features.\n",
+         training did not carry over to the event encoder's features.\n\n\
+         ![held-out success per method and δ with 95 % intervals](heldout/success.svg)\n",
         eval::HELDOUT_SEED_BASE
     );
     summary_table(r, heldout.iter().map(|h| &h.report));

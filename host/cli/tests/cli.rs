@@ -288,6 +288,8 @@ fn the_main_job_writes_a_report_and_skips_finished_stages() {
     }
     assert!(d.join("runs/tiny/real/manifest.json").exists(), "the stand-in real-world set");
     assert!(report.contains("## Held-out forests (1 per δ)"), "{report}");
+    assert!(report.contains("](heldout/success.svg)"), "{report}");
+    assert!(d.join("runs/tiny/heldout/success.svg").exists() && d.join("runs/tiny/heldout/success.png").exists());
     let heldout = report.split("## Held-out forests").nth(1).unwrap();
     for row in [
         "| PPO state teacher |",

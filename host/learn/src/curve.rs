@@ -258,64 +258,6 @@ fn draw_panels(panels: &[Panel<'_>], x_label: &str, out: &Path, title: &str) -> 
     Ok(())
 }
 
-/// Horizontal stacked bars into `out_svg` (and `.png`): one bar per `(label, [first, second])`, the two
-/// parts coloured and named by `parts`, the axis labelled `x_label` (e.g. wall time per training phase).
-pub fn stacked_bars(
-    out_svg: &Path,
-    title: &str,
-    x_label: &str,
-    parts: [&str; 2],
-    bars: &[(String, [f64; 2])],
-) -> Result<(), LearnError> {
-    let fail = |path: &Path, e: String| LearnError::Io { path: path.to_path_buf(), source: std::io::Error::other(e) };
-    draw_bars(out_svg, title, x_label, parts, bars).map_err(|e| fail(out_svg, e.to_string()))?;
-    let png = out_svg.with_extension("png");
-    svg_to_png(out_svg, &png).map_err(|e| fail(&png, e))
-}
-
-fn draw_bars(
-    out: &Path,
-    title: &str,
-    x_label: &str,
-    parts: [&str; 2],
-    bars: &[(String, [f64; 2])],
-) -> Result<(), Box<dyn std::error::Error>> {
-    let root = SVGBackend::new(out, (900, 120 + 45 * bars.len().max(1) as u32)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let x_max = bars.iter().map(|(_, [a, b])| a + b).fold(1e-9, f64::max) * 1.05;
-    let n = bars.len().max(1) as f64;
-    let mut c = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(220)
-        .build_cartesian_2d(0.0..x_max, 0.0..n)?;
-    let label_of = |y: &f64| bars.get(y.floor() as usize).map_or(String::new(), |(l, _)| l.clone());
-    c.configure_mesh()
-        .x_desc(x_label)
-        .y_labels(bars.len().max(1) * 2 + 1)
-        .y_label_formatter(&|y| if (y.fract() - 0.5).abs() < 0.01 { label_of(y) } else { String::new() })
-        .disable_y_mesh()
-        .draw()?;
-    for (k, (colour, part)) in [BLUE.mix(0.7), RED.mix(0.7)].into_iter().zip(parts).enumerate() {
-        let rects = bars.iter().enumerate().map(move |(i, (_, v))| {
-            let start = if k == 0 { 0.0 } else { v[0] };
-            let y = i as f64;
-            Rectangle::new([(start, y + 0.2), (start + v[k], y + 0.8)], colour.filled())
-        });
-        c.draw_series(rects)?
-            .label(part)
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], colour.filled()));
-    }
-    c.configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()?;
-    root.present()?;
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

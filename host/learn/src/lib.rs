@@ -8,6 +8,7 @@
 pub mod action_noise;
 pub mod adam;
 pub mod approx_pilot;
+pub mod bar_chart;
 pub mod checkpoint;
 pub mod curve;
 pub mod dagger;
