@@ -345,28 +345,48 @@ impl AlignSet {
     }
 }
 
-/// The aggregated online data (FIFO of `capacity` rows).
+/// The aggregated online data: the latest `capacity` rows, a ring whose oldest row is `oldest`
+/// once it is full (a new row then overwrites it instead of shifting every row down).
 #[derive(Clone, Debug, Default)]
 struct Buffer {
     obs: Vec<f32>,
     action: Vec<f32>,
     obs_dim: usize,
     capacity: usize,
+    oldest: usize,
 }
 
 impl Buffer {
     fn push(&mut self, obs: &[f32], action: &[f32; 4]) {
-        self.obs.extend_from_slice(obs);
-        self.action.extend_from_slice(action);
-        let over = self.rows().saturating_sub(self.capacity);
-        if over > 0 {
-            self.obs.drain(..over * self.obs_dim);
-            self.action.drain(..over * 4);
+        if self.rows() < self.capacity {
+            self.obs.extend_from_slice(obs);
+            self.action.extend_from_slice(action);
+            return;
         }
+        let (r, d) = (self.oldest, self.obs_dim);
+        self.obs[r * d..(r + 1) * d].copy_from_slice(obs);
+        self.action[r * 4..(r + 1) * 4].copy_from_slice(action);
+        self.oldest = (r + 1) % self.capacity;
     }
 
     fn rows(&self) -> usize {
         self.action.len() / 4
+    }
+
+    /// Where `n` rows drawn uniformly with `rng` are stored, each draw the `k`-th oldest row for a
+    /// uniform `k` (the draws a first-in-first-out list of the same rows would give).
+    fn draw(&self, n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+        let rows = self.rows();
+        (0..n).map(|_| (self.oldest + rng.random_range(0..rows)) % rows).collect()
+    }
+
+    /// Observations and actions, oldest row first (the checkpoint's layout, which a resumed
+    /// buffer starts from with `oldest` 0).
+    fn chronological(&self) -> (Vec<f32>, Vec<f32>) {
+        let (mut obs, mut action) = (self.obs.clone(), self.action.clone());
+        obs.rotate_left(self.oldest * self.obs_dim);
+        action.rotate_left(self.oldest * 4);
+        (obs, action)
     }
 }
 
@@ -392,7 +412,7 @@ fn losses(
     rng: &mut ChaCha8Rng,
 ) -> (Tensor, Option<[Tensor; 3]>) {
     let (nets, obs_dim) = (&student.nets, buffer.obs_dim);
-    let rows: Vec<usize> = (0..cfg.batch_size).map(|_| rng.random_range(0..buffer.rows())).collect();
+    let rows = buffer.draw(cfg.batch_size, rng);
     let o = student.obs_tensor(pick(&buffer.obs, obs_dim, &rows));
     let a_t = tensor(pick(&buffer.action, 4, &rows), 4);
     let h_approx = tch::no_grad(|| nets.approx.forward(&o));
@@ -586,8 +606,9 @@ pub fn train(
         if checkpoint_due(round, cfg.rounds, saved) {
             let at = RoundState { round, env_steps, action_mse_ema: ema, wall_s: row.wall_s };
             let mut c = at.checkpoint(&student, &adam);
-            c.put_f32("buffer.obs", vec![buffer.obs.len()], buffer.obs.clone());
-            c.put_f32("buffer.action", vec![buffer.action.len()], buffer.action.clone());
+            let (obs, action) = buffer.chronological();
+            c.put_f32("buffer.obs", vec![obs.len()], obs);
+            c.put_f32("buffer.action", vec![action.len()], action);
             c.save(&files.last)?;
             saved = Instant::now();
         }
@@ -611,6 +632,30 @@ mod tests {
     use crate::student::StudentConfig;
     use crate::student_model::{MapScales, StudentShapes};
     use std::collections::BTreeMap;
+
+    #[test]
+    fn the_ring_buffer_keeps_and_draws_the_rows_a_fifo_list_would() {
+        let (obs_dim, capacity) = (3, 10);
+        let mut buffer = Buffer { obs_dim, capacity, ..Default::default() };
+        // Reference: every row pushed, the latest `capacity` of them in order.
+        let mut all: Vec<(Vec<f32>, [f32; 4])> = Vec::new();
+        for k in 0..27 {
+            let (obs, action) = (vec![k as f32, -(k as f32), 0.5 * k as f32], [k as f32; 4]);
+            buffer.push(&obs, &action);
+            all.push((obs, action));
+            let kept = &all[all.len().saturating_sub(capacity)..];
+            assert_eq!(buffer.rows(), kept.len());
+            let (obs, action) = buffer.chronological();
+            assert_eq!(obs, kept.iter().flat_map(|(o, _)| o.clone()).collect::<Vec<_>>(), "after {k}");
+            assert_eq!(action, kept.iter().flat_map(|(_, a)| *a).collect::<Vec<_>>(), "after {k}");
+            let mut rng = ChaCha8Rng::seed_from_u64(k);
+            let mut fifo_rng = rng.clone();
+            for r in buffer.draw(16, &mut rng) {
+                let (o, a) = &kept[fifo_rng.random_range(0..kept.len())];
+                assert_eq!((&buffer.obs[r * obs_dim..][..obs_dim], &buffer.action[r * 4..][..4]), (&o[..], &a[..]));
+            }
+        }
+    }
 
     #[test]
     fn the_students_share_rises_as_the_difference_falls() {
@@ -785,7 +830,7 @@ mod tests {
 
         let nets = &student.nets;
         let mse = |a: Tensor, b: &Tensor| (a - b).square().mean(Kind::Float).double_value(&[]);
-        let rows: Vec<usize> = (0..24).map(|_| rng.random_range(0..buffer.rows())).collect();
+        let rows = buffer.draw(24, &mut rng);
         let o = student.obs_tensor(pick(&buffer.obs, obs_dim, &rows));
         let want_online =
             mse(nets.decoder.forward(&nets.approx.forward(&o), &o), &tensor(pick(&buffer.action, 4, &rows), 4));
